@@ -1,0 +1,119 @@
+"""ulscal — calibrate, capture, reconstruct and verify an underwater line-laser scanner.
+
+Arguments are parsed before any heavy import so that ``--help`` answers at once; each command
+imports what it needs when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ulscal import __version__
+
+EPILOG = """\
+conventions (frames, units, names): docs/conventions.md
+commands that are not here yet (calibrate, scan, convert, report, msis) arrive with their
+issues; `ulscal demo` always runs the longest chain that exists and says what it covers."""
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the built-in end-to-end demonstration (no hardware needed)",
+        description=(
+            "Run the longest chain of ulscal that exists today on the built-in reference "
+            "device, with no hardware. Today that is the refraction-aware camera model: the "
+            "uls100 camera behind its flat port, every pixel traced into the water and back, "
+            "the error a pinhole model with a 1.333 focal scale would make, written as JSON "
+            "and a PNG plot. It says which stages of the full chain are not built yet."
+        ),
+    )
+    p.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
+    p.add_argument("--device", default="uls100", help="reference device profile (default: %(default)s)")
+    p.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from ulscal.cli.demo import run_demo
+
+    return run_demo(args.out, device=args.device, temperature_c=args.temperature_c,
+                    salinity_psu=args.salinity_psu)
+
+
+def _add_water(sub) -> None:
+    p = sub.add_parser(
+        "water",
+        help="refractive index and sound speed of water for given conditions",
+        description=(
+            "Print the refractive index of water (Quan & Fry 1995; 0–30 °C, 0–35 PSU, "
+            "400–700 nm) and the speed of sound (Mackenzie 1981 for 25–40 PSU, Marczak 1997 "
+            "for fresh water) for the conditions given."
+        ),
+    )
+    p.add_argument("--temperature-c", type=float, required=True, help="temperature, °C")
+    p.add_argument("--salinity-psu", type=float, default=0.0, help="salinity, PSU (default: %(default)s)")
+    p.add_argument("--depth-m", type=float, default=0.0, help="depth, m, for sound speed (default: %(default)s)")
+    p.add_argument("--wavelength-nm", type=float, default=532.0, help="vacuum wavelength, nm (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=_run_water)
+
+
+def _run_water(args) -> int:
+    import json
+
+    from ulscal.errors import OutOfRangeError
+    from ulscal.optics.water import Water
+
+    w = Water(args.temperature_c, args.salinity_psu, args.depth_m)
+    out = {"temperature_c": w.temperature_c, "salinity_psu": w.salinity_psu, "depth_m": w.depth_m,
+           "wavelength_nm": args.wavelength_nm, "refractive_index": w.refractive_index(args.wavelength_nm)}
+    try:
+        out["sound_speed_m_s"] = w.sound_speed_m_s()
+    except OutOfRangeError as e:
+        out["sound_speed_m_s"] = None
+        out["sound_speed_note"] = str(e)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"refractive index at {args.wavelength_nm:g} nm: {out['refractive_index']:.6f}")
+        if out["sound_speed_m_s"] is None:
+            print(f"sound speed: not available ({out['sound_speed_note']})")
+        else:
+            print(f"sound speed: {out['sound_speed_m_s']:.3f} m/s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ulscal",
+        description=(__doc__ or "").splitlines()[0],
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"ulscal {__version__}")
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND")
+    _add_demo(sub)
+    _add_water(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 0
+    from ulscal.errors import UlscalError
+
+    try:
+        return int(args.func(args) or 0)
+    except UlscalError as e:
+        print(f"ulscal: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
