@@ -47,7 +47,9 @@ def test_splat_conserves_energy_and_centroid():
     rng = np.random.default_rng(5)
     q = rng.uniform(20, 80, size=(500, 2))
     w = rng.uniform(0.5, 2.0, 500)
-    s = rng.uniform(0.3, 2.0, 500)
+    # σ ≥ 0.8 px: for narrower footprints the centroid of the *pixelised* image is itself
+    # biased towards pixel centres ("pixel locking", ∝ exp(-2π²σ²)), a real effect.
+    s = rng.uniform(0.8, 2.0, 500)
     img = splat((100, 100), q, w, s)
     assert img.sum() == pytest.approx(w.sum(), rel=1e-4)
     vv, uu = np.mgrid[0:100, 0:100]
