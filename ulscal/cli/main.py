@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ulscal {__version__}")
     sub = parser.add_subparsers(title="commands", metavar="COMMAND")
     _add_demo(sub)
+    from ulscal.cli.sim_cmd import add_sim_parser
+
+    add_sim_parser(sub)
     _add_water(sub)
     return parser
 

@@ -39,7 +39,7 @@ from ulscal.sim.scene import Scene
 from ulscal.sim.sensor import expose, speckle_grains_per_pixel
 from ulscal.sim.splat import splat
 from ulscal.sim.trace import trace_out_through_port
-from ulscal.sim.water_types import get_water_type
+from ulscal.sim.water_types import WaterType, get_water_type
 
 __all__ = ["VirtualScanner", "StripeFrame", "StripeGroundTruth"]
 
@@ -142,18 +142,29 @@ class VirtualScanner:
     """
 
     def __init__(self, device, scene: Scene, *, water: Water | None = None, water_type: str = "clear",
-                 ambient_e: float = 40.0, oversample: int = 4, backscatter: bool = True):
+                 ambient_e: float = 40.0, oversample: int = 4, backscatter: bool = True, medium: str = "water"):
+        if medium not in ("water", "air"):
+            raise ValueError(f"medium must be 'water' or 'air'; got {medium!r}")
         self.device = device
         self.scene = scene
+        self.medium = medium
         self.water = water if water is not None else Water(10.0, 35.0)
-        self.water_type = get_water_type(water_type)
         self.ambient_e = float(ambient_e)
         self.oversample = int(oversample)
-        self.backscatter = bool(backscatter)
         lam = device.laser.wavelength_nm
-        self.n_water = self.water.refractive_index(lam)
-        self.cam_port = device.camera_port_model(self.n_water)
-        self.window = device.laser_window(self.n_water)
+        if medium == "water":
+            self.water_type = get_water_type(water_type)
+            self.n_water = self.water.refractive_index(lam)
+            self.cam_port = device.camera_port_model(self.n_water)
+            self.window = device.laser_window(self.n_water)
+            self.backscatter = bool(backscatter)
+        else:
+            # The factory: back plate in air, no ports, no window, no water.
+            self.water_type = WaterType("air", 0.0, 0.0, 0.0, "air")
+            self.n_water = 1.0
+            self.cam_port = None
+            self.window = None
+            self.backscatter = False
         self.camera = device.camera
         self.kin = HeadKinematics.from_head_spec(device.head)
         self.grains = speckle_grains_per_pixel(lam, device.optics.f_number, device.optics.pixel_pitch_um)
@@ -167,26 +178,42 @@ class VirtualScanner:
         self.fan_angle_rad = fan
 
     # ------------------------------------------------------------------ geometry
-    def poses(self, angle_deg: float):
-        """``(T_body_cam, T_body_laser)`` at a true head angle (degrees)."""
-        T_body_head = self.kin.T_body_head(angle_deg)
+    def poses(self, angle_deg_or_T):
+        """``(T_body_cam, T_body_laser)`` at a true head angle (degrees) or a head pose (4×4)."""
+        T = np.asarray(angle_deg_or_T, dtype=float)
+        T_body_head = T if T.shape == (4, 4) else self.kin.T_body_head(float(T))
         return T_body_head @ self.device.T_head_cam, T_body_head @ self.device.T_head_laser
+
+    def _project(self, p_cam):
+        """Forward projection of camera-frame points: (in-air ray, pixels, valid)."""
+        if self.cam_port is None:
+            nrm = np.linalg.norm(p_cam, axis=1, keepdims=True)
+            v = p_cam / np.maximum(nrm, 1e-300)
+            ok = p_cam[:, 2] > 0
+        else:
+            v, ok = self.cam_port.forward_project(p_cam)
+        q, ok2 = self.camera.project(v)
+        return v, q, ok & ok2
 
     def _fan(self, phi, T_body_laser):
         """Trace fan rays (angles in air, rad) out of the window; body-frame rays in water."""
         d_l = np.column_stack([np.sin(phi), np.zeros_like(phi), np.cos(phi)])
-        o_w, d_w, T_win, ok = trace_out_through_port(self.window, np.zeros_like(d_l), d_l)
+        if self.window is None:
+            o_w, d_w, T_win, ok = np.zeros_like(d_l), d_l, np.ones(phi.size), np.ones(phi.size, dtype=bool)
+        else:
+            o_w, d_w, T_win, ok = trace_out_through_port(self.window, np.zeros_like(d_l), d_l)
         air_glass_len = np.linalg.norm(o_w, axis=1)
         return (apply_points(T_body_laser, o_w), apply_directions(T_body_laser, d_w), T_win, ok, air_glass_len)
 
     def _observe(self, p_body, T_cam_body, T_body_cam, check_occlusion=True):
         """Project body points into the camera through the port; visibility and return path."""
         p_cam = apply_points(T_cam_body, p_body)
-        v_cam, ok = self.cam_port.forward_project(p_cam)
-        q, ok2 = self.camera.project(v_cam)
-        ok &= ok2
-        o_exit, _, T_port, ok3 = trace_out_through_port(self.cam_port, np.zeros_like(v_cam), v_cam)
-        ok &= ok3
+        v_cam, q, ok = self._project(p_cam)
+        if self.cam_port is None:
+            o_exit, T_port = np.zeros_like(v_cam), np.ones(v_cam.shape[0])
+        else:
+            o_exit, _, T_port, ok3 = trace_out_through_port(self.cam_port, np.zeros_like(v_cam), v_cam)
+            ok &= ok3
         ok &= self._in_image(q, margin=-12.0)    # render a little beyond the edges: no edge bias
         if check_occlusion and np.any(ok):
             idx = np.flatnonzero(ok)
@@ -258,16 +285,21 @@ class VirtualScanner:
         f.step, f.direction = int(step), int(direction)
         return f
 
-    def render_at_angle(self, angle_deg: float, *, laser: bool = True, noise: bool = True,
+    def render_at_angle(self, angle_deg, *, laser: bool = True, noise: bool = True,
                         rng: np.random.Generator | None = None, exposure_us: float | None = None,
-                        ground_truth: bool = True) -> StripeFrame:
-        """Render the frame at a true head angle (degrees)."""
+                        ground_truth: bool = True, extra_e=None) -> StripeFrame:
+        """Render the frame at a true head angle (degrees) or at a head pose ``T_body_head`` (4×4).
+
+        ``extra_e`` (H, W) adds expected photoelectrons of other incoherent light (e.g. the
+        ambient-lit rig texture for a laser-on factory image)."""
         rng = rng if rng is not None else np.random.default_rng(0)
         dev = self.device
         exp_us = float(exposure_us if exposure_us is not None else dev.sensor.exposure_us)
         H, W = self.camera.height_px, self.camera.width_px
         laser_e = np.zeros((H, W))
         other_e = self._ambient(exp_us)
+        if extra_e is not None:
+            other_e = other_e + np.asarray(extra_e, dtype=np.float64)
         gt = StripeGroundTruth.empty()
         if laser:
             n = self.oversample * H
@@ -281,7 +313,13 @@ class VirtualScanner:
             if ground_truth:
                 gt = self._ground_truth(angle_deg, phi, s, e, cos_i)
         img = expose(other_e, dev.sensor, rng, laser_e=laser_e, speckle_grains=self.grains, noise=noise)
-        return StripeFrame(img, 0, 0, angle_deg, self.kin.T_body_head(angle_deg), laser, exp_us, gt, laser_e)
+        T_bh = np.asarray(angle_deg, dtype=float)
+        if T_bh.shape != (4, 4):
+            T_bh = self.kin.T_body_head(float(T_bh))
+            ang = float(angle_deg)
+        else:
+            ang = float("nan")
+        return StripeFrame(img, 0, 0, ang, T_bh, laser, exp_us, gt, laser_e)
 
     def auto_exposure_us(self, angle_deg: float, target_fraction: float = 0.6,
                          limits_us: tuple = (20.0, 50_000.0)) -> float:
@@ -338,9 +376,8 @@ class VirtualScanner:
         # Image size of one σ_y, to choose the number of sub-samples.
         q0 = s["q"][vis]
         probe = apply_points(s["T_cam_body"], p + sigma_y[:, None] * t_y)
-        vq, okp = self.cam_port.forward_project(probe)
-        qp, okq = self.camera.project(vq)
-        sig_img = np.where(okp & okq, np.linalg.norm(qp - q0, axis=1), 0.0)
+        _, qp, okp = self._project(probe)
+        sig_img = np.where(okp, np.linalg.norm(qp - q0, axis=1), 0.0)
         p_cam = apply_points(s["T_cam_body"], p)
         blur = self._blur_sigma_px(p_cam)
         ratio = float(np.percentile(sig_img / blur, 99))
@@ -349,9 +386,7 @@ class VirtualScanner:
         wx = np.exp(-0.5 * xi**2)
         wx /= wx.sum()
         pts = (p[:, None, :] + (xi[None, :, None] * sigma_y[:, None, None]) * t_y[:, None, :]).reshape(-1, 3)
-        v, ok = self.cam_port.forward_project(apply_points(s["T_cam_body"], pts))
-        q, ok2 = self.camera.project(v)
-        ok &= ok2
+        _, q, ok = self._project(apply_points(s["T_cam_body"], pts))
         w = (e[vis][:, None] * wx[None, :]).reshape(-1)
         sig = np.repeat(blur, K)
         splat(out.shape, q[ok], w[ok], sig[ok], out=out)
@@ -378,9 +413,8 @@ class VirtualScanner:
         pts = s["o"][ok_ray, None, :] + dist[..., None] * s["d"][ok_ray, None, :]
         pts = pts.reshape(-1, 3)
         p_cam = apply_points(s["T_cam_body"], pts)
-        v, ok = self.cam_port.forward_project(p_cam)
-        q, ok2 = self.camera.project(v)
-        ok &= ok2 & self._in_image(q)
+        _, q, ok = self._project(p_cam)
+        ok &= self._in_image(q)
         c = wt.attenuation_per_m
         ds = (Lr / M)[:, None] * np.ones((1, M))
         P_ray = (self.device.laser.power_w * (dphi[ok_ray] / self.fan_angle_rad) * s["T_win"][ok_ray])[:, None]
