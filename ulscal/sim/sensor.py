@@ -62,7 +62,9 @@ def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_
     if laser_e is not None:
         lz = np.asarray(laser_e, dtype=np.float64)
         if noise and speckle_grains is not None:
-            lz = lz * speckle_factor(lz.shape, speckle_grains, rng)
+            lit = np.flatnonzero(lz.reshape(-1) > 0)      # speckle only where laser light falls
+            lz = lz.copy()
+            lz.reshape(-1)[lit] *= speckle_factor(lit.size, speckle_grains, rng)
         e += lz
     e += sensor.dark_current_e_per_s * sensor.exposure_us * 1e-6
     if noise:

@@ -24,6 +24,7 @@ from ulscal.geometry._checks import as_vectors
 __all__ = ["splat", "splat_normalized"]
 
 _CHUNK = 1 << 15
+_FLUSH = 1 << 23   # pixel contributions gathered before one bincount over the image
 
 
 def _axis_weights(c: np.ndarray, sigma: np.ndarray, K: int):
@@ -70,8 +71,17 @@ def splat(shape_hw, q_px, weight, sigma_px, *, out: np.ndarray | None = None, ns
     q, w, s = q[keep], w[keep], s[keep]
     if q.shape[0] == 0:
         return img
-    # Group samples by footprint size so each group has one window width.
+    # Group samples by footprint size so each group has one window width; gather the pixel
+    # contributions and add them with as few full-image bincounts as memory allows.
     K_all = np.ceil(nsigma * s + 0.5).astype(np.int64)
+    pend_lin, pend_val, pend_n = [], [], 0
+
+    def flush():
+        nonlocal pend_lin, pend_val, pend_n
+        if pend_n:
+            flat[:] += np.bincount(np.concatenate(pend_lin), weights=np.concatenate(pend_val), minlength=H * W)
+        pend_lin, pend_val, pend_n = [], [], 0
+
     for K in np.unique(K_all):
         sel = np.flatnonzero(K_all == K)
         for i in range(0, sel.size, _CHUNK):
@@ -85,7 +95,12 @@ def splat(shape_hw, q_px, weight, sigma_px, *, out: np.ndarray | None = None, ns
             wv = np.where((vv >= 0) & (vv < H), wv, 0.0) * w[idx, None]
             lin = np.clip(vv, 0, H - 1)[:, :, None] * W + np.clip(uu, 0, W - 1)[:, None, :]
             vals = wv[:, :, None] * wu[:, None, :]
-            flat += np.bincount(lin.ravel(), weights=vals.ravel(), minlength=H * W)
+            pend_lin.append(lin.ravel())
+            pend_val.append(vals.ravel())
+            pend_n += lin.size
+            if pend_n > _FLUSH:
+                flush()
+    flush()
     return img
 
 

@@ -426,8 +426,8 @@ class VirtualScanner:
         gap = np.concatenate([gap, gap[:, -1:]], axis=1).reshape(-1)
         sig = np.maximum(self.device.optics.psf_sigma_px, 0.6 * np.where(np.isfinite(gap), gap, 1.0))
         sig = np.minimum(sig, 16.0)
-        # The glow is smooth: splat it on a grid 4× coarser, then spread it back (energy kept).
-        f = 4
+        # The glow is smooth: splat it on a grid 8× coarser, then spread it back (energy kept).
+        f = 8
         H, W = out.shape
         low = splat(((H + f - 1) // f, (W + f - 1) // f), (q[ok] + 0.5) / f - 0.5, e[ok],
                     np.maximum(sig[ok] / f, 0.5))

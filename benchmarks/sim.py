@@ -1,0 +1,69 @@
+"""Throughput of the virtual scanner; prints one JSON document.
+
+- stripe frames/s: full frames (default noise, ground truth included) of a flat wall at 1 m,
+  for both reference devices, and without ground truth (what `ulscal sim scan` pays per frame
+  when ground truth is off);
+- rig images/s: the factory calibration rig, laser off, in air (if the rig models exist).
+
+Best of several repeats on one core. Usage: python benchmarks/sim.py [--repeats R]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from ulscal.scanner.device import load_device
+from ulscal.sim.scene import Scene
+from ulscal.sim.stripe import VirtualScanner
+
+
+def best_time(fn, repeats: int) -> float:
+    fn()  # warm-up (imports, caches)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    out = {"benchmark": "sim"}
+    for name in ("uls100", "wide"):
+        dev = load_device(name)
+        vs = VirtualScanner(dev, Scene.wall(1.0, yaw_deg=10.0))
+        rng = np.random.default_rng(0)
+        t_gt = best_time(lambda: vs.render(0, 1, rng=rng), args.repeats)
+        t_nogt = best_time(lambda: vs.render(0, 1, rng=rng, ground_truth=False), args.repeats)
+        out[f"stripe_{name}"] = {
+            "image_px": [dev.camera.width_px, dev.camera.height_px],
+            "frames_per_s_with_ground_truth": 1.0 / t_gt, "seconds_per_frame_with_ground_truth": t_gt,
+            "frames_per_s_without_ground_truth": 1.0 / t_nogt,
+        }
+        try:
+            from ulscal.jigs.models import load_jig
+            from ulscal.sim.targets_render import render_rig_image
+
+            rig = load_jig(f"calibration_rig_{name}")
+            t_rig = best_time(lambda: render_rig_image(dev, rig, rng=np.random.default_rng(0)), args.repeats)
+            out[f"rig_{name}"] = {"images_per_s": 1.0 / t_rig, "seconds_per_image": t_rig}
+        except (ImportError, FileNotFoundError, KeyError, ValueError) as e:
+            out[f"rig_{name}"] = {"skipped": str(e)}
+    print(json.dumps(out, indent=2))
+    return out
+
+
+if __name__ == "__main__":
+    main()
