@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ulscal.geometry.transforms import apply_points
+from ulscal.geometry.transforms import apply_points, invert
 
 __all__ = ["Material", "Scene", "RayHits"]
 
@@ -69,10 +69,15 @@ class Scene:
         Object names (for ground truth and reports).
     """
 
-    def __init__(self, vertices, triangles, object_index, materials, T_body_scene=None, names=None):
+    def __init__(self, vertices, triangles, object_index, materials, T_body_scene=None, names=None,
+                 textures=None):
         import open3d as o3d
 
         V = np.asarray(vertices, dtype=np.float64)
+        self.T_body_scene = np.eye(4) if T_body_scene is None else np.asarray(T_body_scene, dtype=np.float64)
+        self.T_scene_body = invert(self.T_body_scene)
+        # textures: object index → callable(points in the scene frame (N, 3)) → albedo (N,)
+        self.textures = dict(textures or {})
         if T_body_scene is not None:
             V = apply_points(T_body_scene, V)
         self.vertices = V
@@ -96,12 +101,33 @@ class Scene:
 
     @classmethod
     def from_jig(cls, jig, T_body_jig) -> "Scene":
-        """Scene of a `ulscal.jigs.models.JigModel` placed at ``T_body_jig``."""
+        """Scene of a `ulscal.jigs.models.JigModel` placed at ``T_body_jig``.
+
+        Printed targets (``jig.targets``) become albedo textures of the plates they are
+        printed on, so a laser line crossing a chessboard is dark on the black squares."""
         m = jig.mesh()
-        mats = [Material(o.material.get("albedo", 0.6) if isinstance(o.material, dict) else o.material.albedo,
-                         o.material.get("specular_f0", 0.04) if isinstance(o.material, dict) else o.material.specular_f0)
-                for o in jig.objects]
-        return cls(m.vertices, m.triangles, m.object_index, mats, T_body_jig, [o.name for o in jig.objects])
+
+        def mat(o):
+            g = o.material.get if isinstance(o.material, dict) else (lambda k, d: getattr(o.material, k, d))
+            return Material(float(g("albedo", 0.6)), float(g("specular_f0", 0.04)))
+
+        names = [o.name for o in jig.objects]
+        textures = {}
+        for tp in getattr(jig, "targets", ()) or ():
+            if tp.plate in names:
+                textures.setdefault(names.index(tp.plate), []).append(tp)
+        tex = {k: _printed_texture(v, mat(jig.objects[k]).albedo) for k, v in textures.items()}
+        return cls(m.vertices, m.triangles, m.object_index, [mat(o) for o in jig.objects], T_body_jig, names, tex)
+
+    def albedo_at(self, obj: np.ndarray, p_body: np.ndarray) -> np.ndarray:
+        """Diffuse albedo of hit points (objects ``obj`` (N,), points (N, 3) in the body frame)."""
+        obj = np.asarray(obj)
+        a = self.albedo[np.maximum(obj, 0)].copy()
+        for k, fn in self.textures.items():
+            sel = np.flatnonzero(obj == k)
+            if sel.size:
+                a[sel] = fn(apply_points(self.T_scene_body, p_body[sel]))
+        return a
 
     @classmethod
     def wall(cls, distance_m: float, *, yaw_deg: float = 0.0, size_m: float = 6.0,
@@ -150,3 +176,17 @@ class Scene:
         d = seg / np.where(L > 0, L, 1.0)[:, None]
         h = self.cast(p_from, d, t_max=np.inf)
         return h.hit & (h.t < L - eps_m)
+
+
+def _printed_texture(placements, plate_albedo: float):
+    """Albedo function of a plate carrying printed targets: the print where it is, else the plate."""
+    def fn(p_scene):
+        a = np.full(p_scene.shape[0], plate_albedo)
+        for tp in placements:
+            p_board = apply_points(invert(np.asarray(tp.T_rig_board)), p_scene)
+            on = np.abs(p_board[:, 2]) < 2e-3
+            r = tp.target.reflectance(p_board[:, :2])
+            printed = on & (r > 0)
+            a = np.where(printed, r, a)
+        return a
+    return fn

@@ -256,7 +256,7 @@ class VirtualScanner:
         obj = np.maximum(hits.obj, 0)
         f0 = self.scene.specular_f0[obj]
         fresnel = f0 + (1.0 - f0) * (1.0 - cos_i) ** 5
-        rho = self.scene.albedo[obj] * (1.0 - fresnel)
+        rho = self.scene.albedo_at(hits.obj, hits.p) * (1.0 - fresnel)
         P = dev.laser.power_w * (dphi / self.fan_angle_rad) * s["T_win"] * np.exp(-c * L_laser)
         intensity = rho * P * cos_e / np.pi                                   # W/sr toward the camera
         cos_pupil = s["v_cam"][:, 2]                                         # pupil foreshortening
