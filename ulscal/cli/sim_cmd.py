@@ -49,6 +49,7 @@ def add_sim_parser(sub) -> None:
     s.add_argument("--laser-off-every", type=int, default=0,
                    help="also write a laser-off frame before every N-th frame; 0 = none (default: %(default)s)")
     s.set_defaults(func=run_scan)
+    add_more_sim_parsers(ss)
 
 
 def _common(s) -> None:
@@ -93,7 +94,8 @@ def run_scan(args) -> int:
     dev = load_device(args.device)
     scene, scene_info = scene_from_spec(args.scene)
     water = Water(args.temperature_c, args.salinity_psu)
-    vs = VirtualScanner(dev, scene, water=water, water_type=args.water_type, ambient_e=args.ambient_e)
+    vs = VirtualScanner(dev, scene, water=water, water_type=args.water_type, ambient_e=args.ambient_e,
+                        speckle_seed=args.seed)
     lo, hi = args.sector_deg
     vs.kin.check_in_sector([lo, hi])
     inc = max(1, int(round(args.step_deg / vs.kin.step_deg)))
@@ -122,4 +124,147 @@ def run_scan(args) -> int:
     path = w.close()
     n_rows = sum(f["stripe_rows"] for f in w.frames)
     print(f"wrote {len(w.frames)} frames ({n_rows} stripe rows with ground truth), exposure {exposure:.0f} µs: {path}")
+    return 0
+
+
+def add_more_sim_parsers(ss) -> None:
+    b = ss.add_parser("boards", help="views of a planar calibration board with true corner pixels",
+                      description="Render views of a planar target at well-spread random poses, in air or "
+                                  "through the camera port in water, with their true corner pixels.")
+    _common(b)
+    b.add_argument("--target", default="chessboard:9x6:30mm",
+                   help="chessboard:COLSxROWS:SQUARE_mm or charuco:SXxSY:SQUARE_mm:MARKER_mm[:DICT] "
+                        "(inner corners for a chessboard, squares for ChArUco) (default: %(default)s)")
+    b.add_argument("--views", type=int, default=15, help="number of views (default: %(default)s)")
+    b.add_argument("--medium", choices=["air", "water"], default="air",
+                   help="air (factory, no port) or water (through the camera port) (default: %(default)s)")
+    b.add_argument("--distance-m", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
+                   help="board distance range, m (default: sized so the board fills 40–85 %% of the image)")
+    b.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
+    b.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    b.set_defaults(func=run_boards)
+
+    r = ss.add_parser("rig", help="the factory calibration rig: laser-off and laser-on images in air",
+                      description="Render the factory calibration rig as the back plate (camera + laser, no "
+                                  "ports) sees it from the rig's mounting: a laser-off and a laser-on image, the "
+                                  "true corner pixels of every rig target and the true laser-stripe pixels.")
+    _common(r)
+    r.add_argument("--rig", default=None, help="rig model name or path (default: calibration_rig_DEVICE)")
+    r.set_defaults(func=run_rig)
+
+    e = ss.add_parser("export-jig", help="export a jig model's mesh to PLY or STL",
+                      description="Write the triangle mesh of a jig model (rig, test jig or scene) in its own frame, m.")
+    e.add_argument("name", help="jig model name or path")
+    e.add_argument("--out", required=True, help="output file, .ply or .stl")
+    e.set_defaults(func=run_export_jig)
+
+
+def parse_target(spec: str):
+    """A target from ``chessboard:9x6:30mm`` or ``charuco:7x5:40mm:30mm[:DICT_5X5_100]``."""
+    from ulscal.jigs.targets import ChessboardTarget, CharucoTarget
+
+    parts = spec.split(":")
+
+    def mm(x):
+        if not x.endswith("mm"):
+            raise ValueError
+        return float(x[:-2]) * 1e-3
+
+    try:
+        kind = parts[0]
+        nx, ny = (int(v) for v in parts[1].lower().split("x"))
+        if kind == "chessboard" and len(parts) == 3:
+            return ChessboardTarget(nx, ny, mm(parts[2]))
+        if kind == "charuco" and len(parts) in (4, 5):
+            kw = {"dictionary": parts[4]} if len(parts) == 5 else {}
+            return CharucoTarget(nx, ny, mm(parts[2]), mm(parts[3]), **kw)
+    except (ValueError, IndexError):
+        pass
+    raise SystemExit(f"bad target {spec!r}: use chessboard:COLSxROWS:SQUARE_mm (e.g. chessboard:9x6:30mm) "
+                     "or charuco:SXxSY:SQUARE_mm:MARKER_mm[:DICT]")
+
+
+def run_boards(args) -> int:
+    from tqdm import tqdm
+
+    from ulscal.optics.water import Water
+    from ulscal.scanner.device import load_device
+    from ulscal.sim.output import atomic_write_text, write_png
+    from ulscal.sim.targets_render import random_board_poses, render_target_view
+
+    dev = load_device(args.device)
+    target = parse_target(args.target)
+    n_water = Water(args.temperature_c, args.salinity_psu).refractive_index(dev.laser.wavelength_nm)
+    rng = np.random.default_rng(args.seed)
+    kw = {"distance_m": tuple(args.distance_m)} if args.distance_m else {}
+    poses = random_board_poses(dev, target, args.views, rng, medium=args.medium, n_water=n_water, **kw)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    views = []
+    for k, T in enumerate(tqdm(poses, desc="rendering views", unit="view")):
+        im = render_target_view(dev, target, T, medium=args.medium, n_water=n_water,
+                                rng=np.random.default_rng([args.seed, k]), noise=not args.no_noise)
+        name = f"view_{k:03d}.png"
+        write_png(out / name, im.image)
+        views.append({"file": name, "T_cam_board": np.asarray(T).tolist(), "corners_px": im.corners_px.tolist(),
+                      "corners_visible": im.corners_visible.tolist()})
+    manifest = {"schema": "ulscal.simboards/1", "ulscal_version": __version__, "device": dev.name,
+                "serial_number": dev.serial_number, "target": target.to_dict(), "medium": args.medium,
+                "n_water": n_water if args.medium == "water" else None, "seed": args.seed,
+                "noise": not args.no_noise, "true_camera": {"K": dev.camera.K.tolist(), "dist": list(dev.camera.dist)},
+                "views": views}
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1))
+    print(f"wrote {len(views)} views of {args.target} ({args.medium}) to {out}")
+    return 0
+
+
+def render_rig_pair(dev, rig, *, seed: int = 0, noise: bool = True):
+    """Laser-off and laser-on factory images of a rig: ``(RigImage, StripeFrame)``.
+
+    The laser-on image is the rig's ambient-lit texture (same expected electrons as the
+    laser-off image) plus the laser line rendered in air (no ports) on the rig, exposed once."""
+    from ulscal.sim.scene import Scene
+    from ulscal.sim.stripe import VirtualScanner
+    from ulscal.sim.targets_render import render_rig_image
+
+    off = render_rig_image(dev, rig, rng=np.random.default_rng([seed, 0]), noise=noise)
+    vs = VirtualScanner(dev, Scene.from_jig(rig, np.eye(4)), medium="air", ambient_e=0.0, speckle_seed=seed)
+    on = vs.render_at_angle(np.asarray(rig.mount["T_rig_head"]), rng=np.random.default_rng([seed, 1]), noise=noise,
+                            extra_e=off.signal_e)
+    return off, on
+
+
+def run_rig(args) -> int:
+    from ulscal.jigs.models import load_jig
+    from ulscal.scanner.device import load_device
+    from ulscal.sim.output import atomic_write_text, write_png
+
+    dev = load_device(args.device)
+    rig = load_jig(args.rig or f"calibration_rig_{dev.name}")
+    off, on = render_rig_pair(dev, rig, seed=args.seed, noise=not args.no_noise)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_png(out / "laser_off.png", off.image)
+    write_png(out / "laser_on.png", on.image)
+    np.savez_compressed(out / "stripe_ground_truth.npz", row=on.gt.rows, u_px=on.gt.u_px, p_rig=on.gt.p_body,
+                        p_cam=on.gt.p_cam, object_index=on.gt.object_index)
+    manifest = {"schema": "ulscal.simrig/1", "ulscal_version": __version__, "device": dev.name,
+                "serial_number": dev.serial_number, "rig": rig.name, "seed": args.seed, "noise": not args.no_noise,
+                "images": {"laser_off": "laser_off.png", "laser_on": "laser_on.png"},
+                "T_rig_cam": off.T_rig_cam.tolist(), "exposure_us": on.exposure_us,
+                "corners": {k: {"corners_px": v.tolist(), "visible": off.corners_visible[k].tolist()}
+                            for k, v in off.corners_px.items()},
+                "stripe_ground_truth": "stripe_ground_truth.npz"}
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1))
+    n_c = sum(int(np.sum(v)) for v in off.corners_visible.values())
+    print(f"wrote the {rig.name} laser-off/laser-on images ({n_c} visible corners, {on.gt.rows.size} stripe rows) to {out}")
+    return 0
+
+
+def run_export_jig(args) -> int:
+    from ulscal.jigs.models import load_jig
+
+    jig = load_jig(args.name)
+    jig.export_mesh(args.out)
+    print(f"wrote {args.out}")
     return 0

@@ -38,7 +38,7 @@ def speckle_factor(shape, grains_per_pixel: float, rng: np.random.Generator) -> 
 
 
 def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_grains: float | None = None,
-           noise: bool = True) -> np.ndarray:
+           noise: bool = True, speckle_rng: np.random.Generator | None = None) -> np.ndarray:
     """Turn expected photoelectrons into a digital image.
 
     Parameters
@@ -51,6 +51,10 @@ def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_
         Expected photoelectrons of coherent laser light from surfaces (gets speckle).
     speckle_grains : float, optional
         Grains per pixel `M` for the speckle of ``laser_e``; no speckle if None.
+    speckle_rng : numpy.random.Generator, optional
+        Generator for the speckle pattern (default ``rng``). Speckle is fixed by the geometry
+        of surface, laser and camera, so a static scene seen twice has the same pattern: give
+        the same generator state for the same geometry.
     noise : bool
         False gives the noise-free image: expected electrons, saturated and quantised only.
 
@@ -64,7 +68,7 @@ def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_
         if noise and speckle_grains is not None:
             lit = np.flatnonzero(lz.reshape(-1) > 0)      # speckle only where laser light falls
             lz = lz.copy()
-            lz.reshape(-1)[lit] *= speckle_factor(lit.size, speckle_grains, rng)
+            lz.reshape(-1)[lit] *= speckle_factor(lit.size, speckle_grains, speckle_rng or rng)
         e += lz
     e += sensor.dark_current_e_per_s * sensor.exposure_us * 1e-6
     if noise:

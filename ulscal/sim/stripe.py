@@ -139,10 +139,16 @@ class VirtualScanner:
         Fan rays per image row.
     backscatter : bool
         Render the laser sheet's glow in the water.
+    medium : {"water", "air"}
+        ``"air"``: the factory (back plate in air, no ports, no window, no attenuation).
+    speckle_seed : int
+        Seed of the speckle patterns: a pattern is fixed by the head pose (a static scene seen
+        twice shows the same speckle; averaging frames does not remove it, as in reality).
     """
 
     def __init__(self, device, scene: Scene, *, water: Water | None = None, water_type: str = "clear",
-                 ambient_e: float = 40.0, oversample: int = 4, backscatter: bool = True, medium: str = "water"):
+                 ambient_e: float = 40.0, oversample: int = 4, backscatter: bool = True, medium: str = "water",
+                 speckle_seed: int = 0):
         if medium not in ("water", "air"):
             raise ValueError(f"medium must be 'water' or 'air'; got {medium!r}")
         self.device = device
@@ -151,6 +157,7 @@ class VirtualScanner:
         self.water = water if water is not None else Water(10.0, 35.0)
         self.ambient_e = float(ambient_e)
         self.oversample = int(oversample)
+        self.speckle_seed = int(speckle_seed)
         lam = device.laser.wavelength_nm
         if medium == "water":
             self.water_type = get_water_type(water_type)
@@ -312,7 +319,12 @@ class VirtualScanner:
                 self._splat_backscatter(other_e, s, dphi, exp_us)
             if ground_truth:
                 gt = self._ground_truth(angle_deg, phi, s, e, cos_i)
-        img = expose(other_e, dev.sensor, rng, laser_e=laser_e, speckle_grains=self.grains, noise=noise)
+        # Speckle is a property of the geometry: the same head pose gives the same pattern.
+        T_key = np.asarray(self.poses(angle_deg)[0])
+        key = np.round(T_key[:3, :] * 1e7).astype(np.int64).ravel() % (2**31)
+        sp_rng = np.random.default_rng([self.speckle_seed, *key.tolist()])
+        img = expose(other_e, dev.sensor, rng, laser_e=laser_e, speckle_grains=self.grains, noise=noise,
+                     speckle_rng=sp_rng)
         T_bh = np.asarray(angle_deg, dtype=float)
         if T_bh.shape != (4, 4):
             T_bh = self.kin.T_body_head(float(T_bh))
