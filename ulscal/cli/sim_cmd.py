@@ -218,22 +218,6 @@ def run_boards(args) -> int:
     return 0
 
 
-def render_rig_pair(dev, rig, *, seed: int = 0, noise: bool = True):
-    """Laser-off and laser-on factory images of a rig: ``(RigImage, StripeFrame)``.
-
-    The laser-on image is the rig's ambient-lit texture (same expected electrons as the
-    laser-off image) plus the laser line rendered in air (no ports) on the rig, exposed once."""
-    from ulscal.sim.scene import Scene
-    from ulscal.sim.stripe import VirtualScanner
-    from ulscal.sim.targets_render import render_rig_image
-
-    off = render_rig_image(dev, rig, rng=np.random.default_rng([seed, 0]), noise=noise)
-    vs = VirtualScanner(dev, Scene.from_jig(rig, np.eye(4)), medium="air", ambient_e=0.0, speckle_seed=seed)
-    on = vs.render_at_angle(np.asarray(rig.mount["T_rig_head"]), rng=np.random.default_rng([seed, 1]), noise=noise,
-                            extra_e=off.signal_e)
-    return off, on
-
-
 def run_rig(args) -> int:
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
@@ -241,6 +225,8 @@ def run_rig(args) -> int:
 
     dev = load_device(args.device)
     rig = load_jig(args.rig or f"calibration_rig_{dev.name}")
+    from ulscal.sim.rig import render_rig_pair
+
     off, on = render_rig_pair(dev, rig, seed=args.seed, noise=not args.no_noise)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
