@@ -13,8 +13,8 @@ from ulscal import __version__
 
 EPILOG = """\
 conventions (frames, units, names): docs/conventions.md
-commands that are not here yet (calibrate, scan, convert, report, msis) arrive with their
-issues; `ulscal demo` always runs the longest chain that exists and says what it covers."""
+commands that are not here yet (scan, convert, report, msis) arrive with their issues;
+`ulscal demo` always runs the longest chain that exists and says what it covers."""
 
 
 def _add_demo(sub) -> None:
@@ -96,8 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ulscal {__version__}")
     sub = parser.add_subparsers(title="commands", metavar="COMMAND")
     _add_demo(sub)
+    from ulscal.cli.calibrate_cmd import add_calibrate_parser
     from ulscal.cli.sim_cmd import add_sim_parser
 
+    add_calibrate_parser(sub)
     add_sim_parser(sub)
     _add_water(sub)
     return parser

@@ -1,0 +1,1 @@
+"""Factory calibration: target detection, intrinsics, laser plane, head geometry, calibration file."""

@@ -1,0 +1,374 @@
+"""Calibration reports: one JSON file and one self-contained HTML page with the same numbers.
+
+A `Report` is a list of sections. Each section gives its numbers (``to_json()``), its plots
+(``figures()``: PNG images made with matplotlib's Agg backend) and its HTML (``html()``), so
+later stages (laser plane, rig, head axis, verdict) add sections without touching this file's
+layout: subclass `Section` and ``report.add(section)``.
+
+``Report.write(out_dir)`` writes ``report.json``, ``report.html`` (PNG plots embedded as base64,
+so the page can be mailed alone) and the PNG files beside them.
+
+`IntrinsicsSection` shows an `IntrinsicsResult`: residual vectors over the image (quiver, with
+the arrow scale stated), per-view RMS bars (rejected views marked), corner coverage map, residual
+histogram, parameters ± σ, the held-out RMS, the worst residuals and every rejected file with
+its reason.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report"]
+
+
+def _esc(x) -> str:
+    return html.escape(str(x))
+
+
+def _fmt(x, digits: int = 6) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return str(int(x))
+    x = float(x)
+    if x == 0.0:
+        return "0"
+    if abs(x) >= 1e4 or abs(x) < 1e-3:
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}"
+
+
+def _table(header, rows, cls="") -> str:
+    h = "".join(f"<th>{_esc(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<table class="{cls}"><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating):
+        return float(x)
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+class Section:
+    """One part of a report. Subclasses set ``key`` and ``title`` and override the three methods."""
+
+    key = "section"
+    title = "Section"
+
+    def to_json(self) -> dict:
+        """The section's numbers (JSON-able)."""
+        return {}
+
+    def figures(self) -> list:
+        """``[(name, png_bytes, caption), …]``."""
+        return []
+
+    def html(self, figure_html: dict) -> str:
+        """The section's HTML body; ``figure_html[name]`` is the ``<figure>`` of each figure."""
+        return "".join(figure_html.values())
+
+
+class Report:
+    """A titled list of sections, written as JSON + HTML (+ PNG files)."""
+
+    def __init__(self, title: str, *, meta: dict | None = None):
+        self.title = title
+        self.meta = dict(meta or {})
+        self.sections: list[Section] = []
+
+    def add(self, section: Section) -> "Report":
+        if any(s.key == section.key for s in self.sections):
+            raise ValueError(f"a section with key {section.key!r} is already in the report")
+        self.sections.append(section)
+        return self
+
+    def to_json(self) -> dict:
+        return _plain({"schema": "ulscal.report/1", "title": self.title, "meta": self.meta,
+                       "sections": {s.key: s.to_json() for s in self.sections}})
+
+    def write(self, out_dir) -> tuple[Path, Path]:
+        """Write ``report.json``, ``report.html`` and the PNGs into ``out_dir`` (created).
+
+        Returns (html_path, json_path).
+        """
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        created = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+        doc = self.to_json()
+        doc["created_utc"] = created
+        parts = []
+        toc = []
+        for s in self.sections:
+            figs = {}
+            files = []
+            for name, png, caption in s.figures():
+                fname = f"{s.key}_{name}.png"
+                (out / fname).write_bytes(png)
+                files.append(fname)
+                b64 = base64.b64encode(png).decode("ascii")
+                figs[name] = (f'<figure><img alt="{_esc(caption)}" src="data:image/png;base64,{b64}">'
+                              f'<figcaption>{_esc(caption)} <span class="file">({_esc(fname)})</span>'
+                              "</figcaption></figure>")
+            doc["sections"][s.key]["figure_files"] = files
+            toc.append(f'<li><a href="#{_esc(s.key)}">{_esc(s.title)}</a></li>')
+            parts.append(f'<section id="{_esc(s.key)}"><h2>{_esc(s.title)}</h2>{s.html(figs)}</section>')
+        meta_rows = [(_esc(k), _esc(json.dumps(v) if isinstance(v, (list, dict)) else v)) for k, v in self.meta.items()]
+        page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{_esc(self.title)}</title>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; color: #222; }}
+table {{ border-collapse: collapse; margin: 0.8em 0; }}
+th, td {{ border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }}
+th {{ background: #eee; }} td:first-child, th:first-child {{ text-align: left; }}
+figure {{ display: inline-block; margin: 0.5em; vertical-align: top; }}
+figure img {{ max-width: 100%; }} figcaption {{ font-size: 0.9em; color: #444; max-width: 40em; }}
+.file {{ color: #888; }} .bad {{ color: #b00; }} .note {{ color: #555; font-style: italic; }}
+</style></head><body>
+<h1>{_esc(self.title)}</h1>
+<p>Created {_esc(created)}. The same numbers are in <code>report.json</code>.</p>
+{_table(("", ""), meta_rows) if meta_rows else ""}
+<ul>{"".join(toc)}</ul>
+{"".join(parts)}
+</body></html>
+"""
+        html_path = out / "report.html"
+        json_path = out / "report.json"
+        html_path.write_text(page, encoding="utf-8")
+        json_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        return html_path, json_path
+
+
+class IntrinsicsSection(Section):
+    """The intrinsics calibration: figures, parameters ± σ, held-out RMS, rejected files.
+
+    Parameters
+    ----------
+    result : IntrinsicsResult
+    detection_rejected : dict, optional
+        File → reason for images that gave no corners (they appear in the per-view chart and
+        the rejected table).
+    """
+
+    key = "intrinsics"
+    title = "Camera intrinsics"
+
+    def __init__(self, result, detection_rejected: dict | None = None):
+        self.r = result
+        self.det_rejected = dict(detection_rejected or {})
+
+    # ------------------------------------------------------------------ numbers
+    def to_json(self) -> dict:
+        d = self.r.summary()
+        d["rejected_detection"] = dict(self.det_rejected)
+        d["rejected_outliers"] = dict(self.r.rejected)
+        d["rejected"] = {**self.det_rejected, **self.r.rejected}
+        d["coverage_grid_counts"] = self.r.coverage_grid.tolist() if self.r.coverage_grid is not None else None
+        d["rounds"] = _plain(self.r.rounds)
+        d["quiver_scale"] = self._quiver_scale()
+        return _plain(d)
+
+    def _all_residuals(self):
+        r = self.r
+        q = np.concatenate([r.image_points[n] for n in r.views])
+        e = np.concatenate([r.residuals_px[n] for n in r.views])
+        return q, e
+
+    def _quiver_scale(self) -> float:
+        """Arrow magnification: the 99th-percentile residual is drawn 4 % of the image width long,
+        rounded down to 1, 2 or 5 × 10^k."""
+        _, e = self._all_residuals()
+        m = float(np.percentile(np.hypot(e[:, 0], e[:, 1]), 99)) if e.size else 0.0
+        if m <= 0:
+            return 1.0
+        s = 0.04 * self.r.image_size[0] / m
+        k = math.floor(math.log10(s))
+        for mult in (5, 2, 1):
+            if mult * 10 ** k <= s:
+                return float(mult * 10 ** k)
+        return float(10 ** k)
+
+    # ------------------------------------------------------------------ plots
+    def figures(self) -> list:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        r = self.r
+        W, H = r.image_size
+        out = []
+        q, e = self._all_residuals()
+        mag = np.hypot(e[:, 0], e[:, 1])
+
+        # 1. residual vectors
+        S = self._quiver_scale()
+        fig, ax = plt.subplots(figsize=(7.5, 7.5 * H / W + 0.6))
+        ax.quiver(q[:, 0], q[:, 1], e[:, 0] * S, e[:, 1] * S, mag, angles="xy", scale_units="xy", scale=1.0,
+                  cmap="viridis", width=0.0025)
+        ref = float(np.percentile(mag, 90)) if mag.size else 0.1
+        ref = float(f"{ref:.1g}") if ref > 0 else 0.1
+        ax.annotate("", xy=(0.05 * W + ref * S, 0.96 * H), xytext=(0.05 * W, 0.96 * H),
+                    arrowprops=dict(arrowstyle="->", color="r"))
+        ax.text(0.05 * W, 0.94 * H, f"{ref:g} px", color="r")
+        ax.set_xlim(-0.5, W - 0.5)
+        ax.set_ylim(H - 0.5, -0.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("u (px)")
+        ax.set_ylabel("v (px)")
+        ax.set_title(f"Residuals observed − projected, arrows magnified ×{S:g}")
+        out.append(("residual_vectors", _png(fig),
+                    f"Reprojection residuals of all {len(mag)} corners of the {r.n_views_used} used views, drawn "
+                    f"at the corners and magnified {S:g}× (an arrow of {S:g} px on the image axes is a 1 px "
+                    f"residual; red reference arrow: {ref:g} px). Colour: residual length."))
+
+        # 2. per-view RMS
+        names = list(r.views) + list(r.rejected) + list(self.det_rejected)
+        vals = ([r.view_rms_px[n] for n in r.views] + [r.rejected_view_rms_px.get(n, 0.0) for n in r.rejected]
+                + [0.0] * len(self.det_rejected))
+        held = set(r.holdout.held_out) if r.holdout else set()
+        colours = (["#f0a030" if n in held else "#3070b0" for n in r.views] + ["#c03030"] * len(r.rejected)
+                   + ["#888888"] * len(self.det_rejected))
+        fig, ax = plt.subplots(figsize=(max(6.0, 0.28 * len(names) + 2), 4))
+        x = np.arange(len(names))
+        ax.bar(x, vals, color=colours)
+        for k, n in enumerate(names):
+            if n in self.det_rejected:
+                ax.text(k, 0, "×", ha="center", va="bottom", color="#c03030", fontsize=12)
+        ax.axhline(r.rms_px, color="k", lw=0.8, ls=":", label=f"overall RMS {r.rms_px:.3f} px")
+        if r.rounds and "threshold_px" in r.rounds[-1]:
+            ax.axhline(r.rounds[-1]["threshold_px"], color="#c03030", lw=0.8, ls="--",
+                       label=f"outlier threshold {r.rounds[-1]['threshold_px']:.3f} px")
+        ax.set_xticks(x)
+        ax.set_xticklabels(names, rotation=90, fontsize=7)
+        ax.set_ylabel("view RMS (px)")
+        from matplotlib.patches import Patch
+
+        handles = ax.get_legend_handles_labels()[0] + [
+            Patch(color="#3070b0", label="used"), Patch(color="#f0a030", label="used, held out in the split"),
+            Patch(color="#c03030", label="rejected outlier"), Patch(color="#888888", label="× no corners")]
+        ax.legend(handles=handles, fontsize=7, loc="upper right")
+        ax.set_title("RMS reprojection error per view")
+        out.append(("view_rms", _png(fig),
+                    "True RMS (sqrt of the mean squared residual) per view. Red: views rejected as outliers (their "
+                    "RMS in the round that dropped them); grey ×: images without corners."))
+
+        # 3. coverage
+        grid = r.coverage_grid
+        fig, ax = plt.subplots(figsize=(7.5, 7.5 * H / W + 0.6))
+        im = ax.imshow(grid, extent=(-0.5, W - 0.5, H - 0.5, -0.5), cmap="Greens", vmin=0, alpha=0.8,
+                       interpolation="nearest")
+        ax.plot(q[:, 0], q[:, 1], ".", ms=1.5, color="k")
+        gr, gc = grid.shape
+        for i in range(gc + 1):
+            ax.axvline(-0.5 + i * W / gc, color="#999", lw=0.5)
+        for j in range(gr + 1):
+            ax.axhline(-0.5 + j * H / gr, color="#999", lw=0.5)
+        ax.set_xlim(-0.5, W - 0.5)
+        ax.set_ylim(H - 0.5, -0.5)
+        ax.set_aspect("equal")
+        fig.colorbar(im, ax=ax, label="corners per cell", shrink=0.7)
+        ax.set_title(f"Corner coverage: {100 * r.coverage:.0f} % of {gc}×{gr} cells")
+        out.append(("coverage", _png(fig),
+                    f"Corners of the used views over the image; cells of a {gc}×{gr} grid shaded by their corner "
+                    f"count. {100 * r.coverage:.0f} % of the cells hold at least one corner: distortion is "
+                    "extrapolated, not measured, in the empty ones."))
+
+        # 4. histogram
+        fig, ax = plt.subplots(figsize=(6, 3.8))
+        bins = np.linspace(0, max(float(mag.max()) if mag.size else 1.0, 1e-6), 40)
+        ax.hist(mag, bins=bins, color="#3070b0")
+        ax.axvline(r.rms_px, color="k", ls=":", label=f"RMS {r.rms_px:.3f} px")
+        ax.set_xlabel("|residual| (px)")
+        ax.set_ylabel("corners")
+        ax.legend()
+        ax.set_title("Residual lengths")
+        out.append(("residual_histogram", _png(fig),
+                    f"Lengths of the {len(mag)} residuals; the RMS is sqrt(mean |e|²) = {r.rms_px:.4f} px."))
+        return out
+
+    # ------------------------------------------------------------------ html
+    def html(self, figure_html: dict) -> str:
+        r = self.r
+        rows = []
+        for n, v, s in zip(r.param_names, r.params, r.sigma):
+            free = n in r.free
+            rel = f"{100 * s / abs(v):.3g} %" if free and v != 0 else "—"
+            rows.append((_esc(n), _fmt(v, 8), _fmt(s, 3) if free else "fixed", rel))
+        params = _table(("parameter", "value", "σ (1 std)", "σ / |value|"), rows)
+        hold = r.holdout
+        figs = [("true RMS over all corners (px)", _fmt(r.rms_px, 5)),
+                ("OpenCV's returned RMS (px)", _fmt(r.rms_opencv_px, 5)),
+                ("held-out RMS (px), pose-only refit", _fmt(hold.holdout_rms_px, 5) if hold else "—"),
+                ("training RMS of the split (px)", _fmt(hold.train_rms_px, 5) if hold else "—"),
+                ("per-coordinate residual σ (px)", _fmt(r.residual_sigma_px, 5)),
+                ("views used / outliers / without corners",
+                 f"{r.n_views_used} / {len(r.rejected)} / {len(self.det_rejected)}"),
+                ("corners used", str(r.n_corners)),
+                ("image coverage", f"{100 * r.coverage:.1f} %"),
+                ("distortion model", _esc(r.model)),
+                ("image size (px)", f"{r.image_size[0]} × {r.image_size[1]}")]
+        figures_tbl = _table(("figure", "value"), figs)
+        split = ""
+        if hold:
+            split = (f"<p>Held-out split: trained on {len(hold.train)} views, held out "
+                     f"{_esc(', '.join(hold.held_out))}; each held-out view gets a pose-only refit "
+                     "(cv2.solvePnP, SOLVEPNP_ITERATIVE) with the training intrinsics fixed.</p>"
+                     + _table(("held-out view", "RMS (px)"),
+                              [(_esc(n), _fmt(v, 4)) for n, v in hold.view_rms_px.items()]))
+        worst = _table(("view", "corner", "|e| (px)", "u (px)", "v (px)", "du (px)", "dv (px)"),
+                       [(_esc(w["view"]), str(w["corner"]), _fmt(w["residual_px"], 4), _fmt(w["u_px"], 6),
+                         _fmt(w["v_px"], 6), _fmt(w["du_px"], 3), _fmt(w["dv_px"], 3)) for w in r.worst])
+        rej_rows = ([(_esc(n), "no corners", _esc(why)) for n, why in self.det_rejected.items()]
+                    + [(_esc(n), "outlier", _esc(why)) for n, why in r.rejected.items()])
+        rejected = (_table(("file", "stage", "reason"), rej_rows, "bad") if rej_rows
+                    else "<p>No image was rejected.</p>")
+        rule = f"<p>Outlier rule: {_esc(r.outlier_rule.describe())}.</p>" if r.outlier_rule else \
+            "<p>No outlier rejection.</p>"
+        notes = "".join(f'<p class="note">{_esc(n)}</p>' for n in r.notes)
+        return ("<h3>Figures</h3>" + figures_tbl + "<h3>Parameters</h3>" + params
+                + "<p>σ from the Jacobian of the reprojection (poses eliminated), scaled by the residual variance; "
+                  "OpenCV's stdDeviationsIntrinsics are in report.json (sigma_opencv).</p>"
+                + split + "<h3>Plots</h3>" + "".join(figure_html.values())
+                + "<h3>Largest residuals</h3>" + worst + "<h3>Rejected images</h3>" + rule + rejected + notes)
+
+
+def write_intrinsics_report(out_dir, result, *, detection_rejected: dict | None = None, title: str | None = None,
+                            meta: dict | None = None) -> tuple[Path, Path]:
+    """Write the intrinsics report (``report.html``, ``report.json``, PNGs) into ``out_dir``.
+
+    Returns (html_path, json_path).
+    """
+    rep = Report(title or "ulscal intrinsics calibration", meta=meta)
+    rep.add(IntrinsicsSection(result, detection_rejected))
+    return rep.write(out_dir)
