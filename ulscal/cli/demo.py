@@ -1,16 +1,18 @@
 """`ulscal demo`: the longest end-to-end chain that exists, on the built-in reference device.
 
-Today (foundation stage) the chain is the refraction-aware camera model. The demo
-1. builds the reference device's camera (pinhole + distortion) behind its flat port, with the
-   water index from the given temperature and salinity;
-2. traces every 4th pixel of the image into the water (closed-form back-projection) and back
-   (exact forward projection), and reports the worst round-trip error in px;
-3. measures what a pinhole model with the focal length scaled by n_water (the usual shortcut)
-   gets wrong: the pixel error of points 1 m away and the lateral error in mm, over the image;
-4. writes ``flatport_demo.json`` and ``flatport_error.png`` into the output folder.
+Stages that exist today:
 
-Calibration, the virtual scanner, stripe extraction, capture and the jig report are later
-stages; the demo lists them as not yet built rather than pretending.
+1. the refraction-aware camera model: the reference device's camera (pinhole + distortion)
+   behind its flat port, with the water index from the given temperature and salinity; every
+   4th pixel traced into the water (closed-form back-projection) and back (exact forward
+   projection); what a pinhole with the focal length scaled by n_water gets wrong
+   (``flatport_demo.json``, ``flatport_error.png``);
+2. the virtual scanner: the factory rig images (laser off and on, in air) with their true
+   corners, and an underwater sector scan of the test jig through both ports with the exact
+   ground truth of every stripe row (``virtual_scanner/``, ``scan_ground_truth.png``).
+
+Calibration, stripe-to-cloud reconstruction, capture over the wire protocol and the jig report
+are later stages; the demo lists them as not yet built rather than pretending.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 
 from ulscal import __version__
 
-NOT_YET = ["virtual scanner (rig and stripe rendering)", "factory calibration", "stripe extraction and triangulation",
+NOT_YET = ["factory calibration", "stripe extraction and triangulation to clouds",
            "wire protocol, firmware emulator and capture", "jig registration and measurement report"]
 
 
@@ -48,6 +50,7 @@ def reference_camera(device: str, n_water: float):
 
 
 def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, salinity_psu: float = 35.0) -> int:
+    """Run the demo stages into ``out_dir``; returns the exit code."""
     from ulscal.optics.water import Water
 
     out = Path(out_dir)
@@ -59,7 +62,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     hfov, vfov = cam.fov_deg()
     print(f"ulscal {__version__} demo — device {device} ({cam.width_px}×{cam.height_px}, "
           f"{hfov:.0f}°×{vfov:.0f}° in air), water {temperature_c} °C, {salinity_psu} PSU, n = {n_w:.5f}")
-    print("stage 1/1: refraction-aware camera model (the only stage built so far)")
+    print("stage 1/2: refraction-aware camera model")
 
     u, v = np.meshgrid(np.arange(0, cam.width_px, 4.0), np.arange(0, cam.height_px, 4.0))
     q = np.stack([u, v], axis=-1)
@@ -102,9 +105,77 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     print(f"  traced {n_pts} pixels into the water and back: worst round trip {round_trip_px:.2e} px")
     print(f"  a pinhole with f × {n_w:.3f} is wrong by up to {summary['scaled_pinhole_error_at_1m']['max_px']:.1f} px "
           f"({summary['scaled_pinhole_error_at_1m']['max_lateral_mm']:.1f} mm at 1 m) at the image corners")
-    print(f"wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
+    print(f"  wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
+    summary["virtual_scanner"] = _virtual_scanner_stage(out, device, water)
+    (out / "demo.json").write_text(json.dumps(summary, indent=2))
+    print(f"summary: {out / 'demo.json'}")
     print("not built yet: " + "; ".join(NOT_YET))
     return 0
+
+
+def _virtual_scanner_stage(out: Path, device: str, water) -> dict:
+    """Stage 2: factory rig images and an underwater scan of the test jig, with ground truth."""
+    from tqdm import tqdm
+
+    from ulscal.jigs.models import load_jig
+    from ulscal.scanner.device import load_device
+    from ulscal.scanner.kinematics import scan_steps
+    from ulscal.cli.sim_cmd import scene_from_spec
+    from ulscal.sim.output import ScanWriter, write_png
+    from ulscal.sim.rig import render_rig_pair
+    from ulscal.sim.stripe import VirtualScanner
+
+    print("stage 2/2: virtual scanner (physically based frames with exact ground truth)")
+    vs_dir = out / "virtual_scanner"
+    (vs_dir / "rig").mkdir(parents=True, exist_ok=True)
+    dev = load_device(device)
+    rig = load_jig(f"calibration_rig_{dev.name}")
+    off, on = render_rig_pair(dev, rig, seed=0)
+    write_png(vs_dir / "rig" / "laser_off.png", off.image)
+    write_png(vs_dir / "rig" / "laser_on.png", on.image)
+    n_corners = int(sum(np.sum(v) for v in off.corners_visible.values()))
+    print(f"  factory rig {rig.name}: laser-off and laser-on images, {n_corners} true corners, "
+          f"{on.gt.rows.size} true stripe rows -> {vs_dir / 'rig'}")
+    scene, info = scene_from_spec("test_jig")
+    vs = VirtualScanner(dev, scene, water=water)
+    steps, dirs = scan_steps(vs.kin.step_for_angle(-40.0), vs.kin.step_for_angle(40.0), int(round(2.0 / vs.kin.step_deg)))
+    exposure = vs.auto_exposure_us(0.0)
+    w = ScanWriter(vs_dir / "scan", {"schema": "ulscal.simscan/1", "device": dev.name, "serial_number": dev.serial_number,
+                                      "scene": info, "exposure_us": exposure, "n_water": vs.n_water})
+    pts, rng_m = [], []
+    for f in tqdm(vs.scan(steps, dirs, exposure_us=exposure), total=steps.size, desc="  scanning the test jig",
+                  unit="frame"):
+        w.add(f)
+        pts.append(f.gt.p_body)
+        rng_m.append(np.linalg.norm(f.gt.p_cam, axis=1))
+    w.close()
+    P = np.concatenate(pts)
+    R = np.concatenate(rng_m)
+    _plot_cloud(out / "scan_ground_truth.png", P, R, dev.name)
+    print(f"  test jig scan: {steps.size} frames over ±40°, {P.shape[0]} true points at {R.min():.2f}–{R.max():.2f} m "
+          f"-> {vs_dir / 'scan'}, picture {out / 'scan_ground_truth.png'}")
+    return {"rig": {"name": rig.name, "true_corners": n_corners, "true_stripe_rows": int(on.gt.rows.size)},
+            "scan": {"frames": int(steps.size), "true_points": int(P.shape[0]), "range_m": [float(R.min()), float(R.max())],
+                     "exposure_us": exposure}}
+
+
+def _plot_cloud(path: Path, P, R, device: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
+    for ax, (i, j), lab in ((axes[0], (0, 1), ("x (forward), m", "y (left), m")),
+                            (axes[1], (1, 2), ("y (left), m", "z (up), m"))):
+        sc = ax.scatter(P[:, i], P[:, j], c=R, s=0.3, cmap="viridis")
+        ax.set_aspect("equal")
+        ax.set_xlabel(lab[0])
+        ax.set_ylabel(lab[1])
+    fig.colorbar(sc, ax=axes, label="range from the camera, m")
+    fig.suptitle(f"{device}: true surface points of a simulated test-jig scan (body frame; top and front views)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _plot(path: Path, err_px, lateral_mm, good, device: str, n_w: float, size) -> None:
