@@ -62,8 +62,10 @@ def test_write_read_round_trip(cal, tmp_path):
     d = back.doc
     assert d["schema"] == SCHEMA
     for key in ("laser", "camera_port", "T_head_cam", "head", "stepper"):
-        assert d[key]["source"] == "device_profile:uls100"
-    np.testing.assert_array_equal(d["T_head_cam"]["matrix"], load_device("uls100").T_head_cam)
+        assert d[key]["source"] == "device_profile:uls100 (design)"
+    # design values only: never the virtual device's as-built (true) misalignments
+    np.testing.assert_array_equal(d["T_head_cam"]["matrix"], load_device("uls100").T_head_cam_design)
+    assert not np.allclose(d["T_head_cam"]["matrix"], load_device("uls100").T_head_cam, atol=1e-6)
     prov = d["provenance"]
     assert prov["images_used"] == [f"view{k:02d}.png" for k in range(8)]
     assert prov["images_rejected"] == {"blank.png": "blank: no contrast"}

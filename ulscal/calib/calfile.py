@@ -186,8 +186,13 @@ def make_provenance(*, images_used=(), images_rejected=None, figures=None, targe
 
 def device_sections(device) -> dict:
     """Sections taken from a `DeviceProfile`: laser (fan, window), camera port, T_head_cam, head
-    axis and zero offset, stepper constants — each with ``source = "device_profile:<name>"``."""
-    src = f"device_profile:{device.name}"
+    axis and zero offset, stepper constants — each with ``source = "device_profile:<name> (design)"``.
+
+    Only *design* values are taken (the drawing, never the as-built misalignments that a virtual
+    device's profile also holds as its ground truth): poses without their ``rotvec_deg``, the head
+    axis along body z through the origin with zero offset 0. Calibration stages overwrite the
+    sections they measure."""
+    src = f"device_profile:{device.name} (design)"
 
     def port(p, with_source=True):
         d = {"normal_head": p.normal_head, "distance_m": p.distance_m,
@@ -199,13 +204,13 @@ def device_sections(device) -> dict:
     L, h = device.laser, device.head
     return _plain({
         "laser": {"source": src, "wavelength_nm": L.wavelength_nm, "fan_angle_air_deg": L.fan_angle_air_deg,
-                  "T_head_laser": L.T_head_laser, "window": port(L.window, with_source=False)},
+                  "T_head_laser": device.T_head_laser_design, "window": port(L.window, with_source=False)},
         "camera_port": port(device.camera_port),
-        "T_head_cam": {"source": src, "matrix": device.T_head_cam},
-        "head": {"source": src, "axis_body": h.axis_body, "axis_point_body_m": h.axis_point_body_m,
-                 "zero_offset_deg": h.zero_offset_deg, "T_body_head0": h.T_body_head0},
+        "T_head_cam": {"source": src, "matrix": device.T_head_cam_design},
+        "head": {"source": src, "axis_body": [0.0, 0.0, 1.0], "axis_point_body_m": [0.0, 0.0, 0.0],
+                 "zero_offset_deg": 0.0, "T_body_head0": h.T_body_head0},
         "stepper": {"source": src, "motor_steps_per_rev": h.motor_steps_per_rev, "gear_ratio": h.gear_ratio,
-                    "microsteps": h.microsteps, "step_deg": h.step_deg, "backlash_arcmin": h.backlash_arcmin,
+                    "microsteps": h.microsteps, "step_deg": h.step_deg, "backlash_arcmin": 0.0,
                     "sector_deg": list(h.sector_deg), "max_steps_per_s": h.max_steps_per_s},
     })
 

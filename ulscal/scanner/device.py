@@ -41,11 +41,13 @@ class DeviceProfileError(UlscalError, ValueError):
     """A device profile is missing a field, has a wrong value, or cannot be found."""
 
 
-def pose_from_dict(d: dict, what: str) -> np.ndarray:
-    """4×4 transform from a pose block (see the module docstring)."""
+def pose_from_dict(d: dict, what: str, *, design: bool = False) -> np.ndarray:
+    """4×4 transform from a pose block (see the module docstring).
+
+    ``design=True`` drops the as-built misalignment (``rotvec_deg``): the pose as drawn."""
     try:
         R = np.asarray(d.get("R", np.eye(3)), dtype=float)
-        if "rotvec_deg" in d:
+        if "rotvec_deg" in d and not design:
             R = R_from_rotvec(np.radians(np.asarray(d["rotvec_deg"], dtype=float))) @ R
         t = np.asarray(d.get("t_m", [0.0, 0.0, 0.0]), dtype=float)
     except (TypeError, ValueError) as e:
@@ -160,6 +162,16 @@ class DeviceProfile:
     @property
     def T_head_laser(self) -> np.ndarray:
         return self.laser.T_head_laser
+
+    @property
+    def T_head_laser_design(self) -> np.ndarray:
+        """The laser's pose in the head as designed (without the as-built misalignment)."""
+        return pose_from_dict(self.raw["laser"]["T_head_laser"], "laser.T_head_laser", design=True)
+
+    @property
+    def T_head_cam_design(self) -> np.ndarray:
+        """The camera's pose in the head as designed (without the as-built misalignment)."""
+        return pose_from_dict(self.raw["T_head_cam"], "T_head_cam", design=True)
 
     @property
     def T_cam_laser(self) -> np.ndarray:
