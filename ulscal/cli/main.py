@@ -99,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ulscal.cli.calibrate_cmd import add_calibrate_parser
     from ulscal.cli.sim_cmd import add_sim_parser
 
-    add_calibrate_parser(sub)
+    from ulscal.cli.station_cmd import add_station_parser
+
+    add_station_parser(add_calibrate_parser(sub))
     add_sim_parser(sub)
     _add_water(sub)
     return parser

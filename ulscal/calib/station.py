@@ -1,0 +1,301 @@
+"""The factory calibration station: from station images to a verified calibration file.
+
+A station run reads one folder (written by the station's cameras, or by `simulate_station`
+on the virtual scanner)::
+
+    station.json        {"schema": "ulscal.station/1", "board_target": "chessboard:9x6:30mm",
+                         "head_scan": {"fixture": NAME, "frames": [{"file", "step", "direction"}]}}
+    boards/*.png        views of a planar board (intrinsics)
+    rig/laser_off.png   the back plate clamped in the rig, laser off …
+    rig/laser_on.png    … and on (camera pose in the rig → T_head_cam; laser plane)
+    head/*.png          the assembled scanner in its head fixture at several head steps
+                        (axis, zero offset, backlash)
+
+and does, in order (DESIGN §6, thesis §3.6):
+
+1. intrinsics from the board views (`ulscal.calib.intrinsics`);
+2. the camera pose in the rig from the rig targets' corners (`estimate_pose`), hence
+   ``T_head_cam = T_rig_head⁻¹ · T_rig_cam``;
+3. the laser plane from the laser-on/laser-off pair on the rig's plates (`laser_plane`);
+4. the head geometry from the head scan (`head`);
+5. the verdict against configurable thresholds, the calibration file (only if every step ran:
+   a failed step leaves no file) and the report.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ulscal import __version__
+from ulscal.calib.errors import CalibrationError
+
+__all__ = ["Thresholds", "StationResult", "simulate_station", "run_station", "STATION_SCHEMA"]
+
+STATION_SCHEMA = "ulscal.station/1"
+
+
+@dataclass
+class Thresholds:
+    """Pass/fail limits of the station (each check is reported with its value and limit)."""
+
+    rms_px_max: float = 0.25                 # intrinsics reprojection RMS
+    holdout_rms_px_max: float = 0.35         # held-out views
+    coverage_min: float = 0.45               # fraction of image cells with corners
+    focal_sigma_rel_max: float = 5e-4        # σ(f)/f
+    rig_pose_rms_px_max: float = 0.3         # rig corners after the pose fit
+    plane_rms_m_max: float = 0.5e-3          # laser-plane fit residual
+    plane_normal_sigma_deg_max: float = 0.02
+    plane_offset_sigma_m_max: float = 0.1e-3
+    head_rms_m_max: float = 0.5e-3           # head-scan residual
+    backlash_arcmin_max: float = 20.0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Thresholds":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise CalibrationError(f"unknown threshold(s) {sorted(unknown)}; known: {sorted(cls.__dataclass_fields__)}")
+        return cls(**d)
+
+
+@dataclass
+class StationResult:
+    calibration: object
+    checks: list = field(default_factory=list)
+    passed: bool = False
+    figures: dict = field(default_factory=dict)
+    report_dir: Path | None = None
+    seconds: float = 0.0
+
+
+def _check(checks, name, value, limit, kind="max", unit=""):
+    ok = (value <= limit) if kind == "max" else (value >= limit)
+    checks.append({"check": name, "value": float(value), "limit": float(limit), "kind": kind, "unit": unit,
+                   "pass": bool(ok)})
+
+
+# ----------------------------------------------------------------------------- simulation
+def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, n_boards: int = 14,
+                     board_target: str = "chessboard:9x6:30mm", seed: int = 0, progress: bool = True) -> Path:
+    """Render the station's images on the virtual scanner (true device = the profile)."""
+    from tqdm import tqdm
+
+    from ulscal.calib.head import load_head_fixture, plan_head_scan
+    from ulscal.cli.sim_cmd import parse_target
+    from ulscal.geometry.transforms import invert
+    from ulscal.jigs.models import load_jig
+    from ulscal.scanner.device import load_device
+    from ulscal.scanner.kinematics import HeadKinematics
+    from ulscal.sim.output import atomic_write_text, write_png
+    from ulscal.sim.rig import render_rig_pair
+    from ulscal.sim.targets_render import random_board_poses, render_target_view
+
+    dev = load_device(device_name)
+    out = Path(out_dir)
+    for sub in ("boards", "rig", "head"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    target = parse_target(board_target)
+    rng = np.random.default_rng(seed)
+    poses = random_board_poses(dev, target, n_boards, rng)
+    bar = (lambda it, **k: tqdm(it, **k)) if progress else (lambda it, **k: it)
+    for k, T in enumerate(bar(poses, desc="station: board views", unit="view")):
+        im = render_target_view(dev, target, T, rng=np.random.default_rng([seed, 1, k]))
+        write_png(out / "boards" / f"board_{k:02d}.png", im.image)
+    rig = load_jig(rig_name or f"calibration_rig_{dev.name}")
+    off, on = render_rig_pair(dev, rig, seed=seed)
+    write_png(out / "rig" / "laser_off.png", off.image)
+    write_png(out / "rig" / "laser_on.png", on.image)
+    fixture = load_head_fixture(f"head_fixture_{dev.name}")
+    steps, dirs = plan_head_scan(dev, fixture)
+    kin = HeadKinematics.from_head_spec(dev.head)
+    frames = []
+    for k, (s, d) in enumerate(bar(list(zip(steps, dirs)), desc="station: head scan", unit="frame")):
+        T_cam_board = invert(kin.T_body_head_at_step(int(s), int(d)) @ dev.T_head_cam) @ fixture.T_body_board
+        im = render_target_view(dev, fixture.target, T_cam_board, medium="water", n_water=1.0,
+                                rng=np.random.default_rng([seed, 2, k]))
+        name = f"head_{k:02d}.png"
+        write_png(out / "head" / name, im.image)
+        frames.append({"file": name, "step": int(s), "direction": int(d)})
+    station = {"schema": STATION_SCHEMA, "simulated": True, "device": dev.name, "serial_number": dev.serial_number,
+               "board_target": board_target, "rig": rig.name,
+               "head_scan": {"fixture": fixture.name, "frames": frames}, "seed": seed}
+    atomic_write_text(out / "station.json", json.dumps(station, indent=1))
+    return out
+
+
+# ----------------------------------------------------------------------------- the station
+def run_station(images_dir, out_path, *, device: str, rig: str | None = None, report_dir=None,
+                thresholds: Thresholds | None = None, serial: str | None = None, progress: bool = True,
+                command_line=None) -> StationResult:
+    """Run the whole station (see the module docstring); returns the result with the verdict.
+
+    Raises
+    ------
+    CalibrationError
+        Missing or bad input (names the file and what to do); no calibration file is written.
+    """
+    import cv2
+
+    from ulscal.calib.calfile import calibration_from_intrinsics, write_calibration
+    from ulscal.calib.detect import detect_corners, detect_folder, load_image
+    from ulscal.calib.extrinsics import estimate_pose
+    from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
+    from ulscal.calib.intrinsics import calibrate_intrinsics
+    from ulscal.calib.laser_plane import calibrate_laser_plane
+    from ulscal.cli.sim_cmd import parse_target
+    from ulscal.geometry.transforms import invert, rotation_angle
+    from ulscal.jigs.models import load_jig
+    from ulscal.scanner.device import load_device
+
+    t0 = time.perf_counter()
+    thresholds = thresholds or Thresholds()
+    images = Path(images_dir)
+    meta_path = images / "station.json"
+    if not meta_path.exists():
+        raise CalibrationError(f"{meta_path}: missing: a station folder holds station.json, boards/, rig/ and head/ "
+                               "(see `ulscal calibrate station --help`)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"{meta_path}: not valid JSON: {e}") from None
+    if meta.get("schema") != STATION_SCHEMA:
+        raise CalibrationError(f"{meta_path}: schema is {meta.get('schema')!r}, expected {STATION_SCHEMA!r}")
+    dev = load_device(device)
+    serial = serial or meta.get("serial_number") or dev.serial_number
+    rig_model = load_jig(rig or meta.get("rig") or f"calibration_rig_{dev.name}")
+    target = parse_target(meta.get("board_target", "chessboard:9x6:30mm"))
+    checks: list = []
+    figures: dict = {}
+
+    # 1. intrinsics
+    det = detect_folder(images / "boards", target, progress=progress)
+    if len(det.detections) < 3:
+        raise CalibrationError(f"{images / 'boards'}: {len(det.detections)} usable board views "
+                               f"(rejected: {det.rejected}); the station needs at least 3, better 10–20")
+    ds = det.detections
+    intr = calibrate_intrinsics([d.object_points for d in ds], [d.corners_px for d in ds], ds[0].image_size,
+                                names=[d.file for d in ds], holdout=max(2, len(ds) // 5))
+    cam = intr.camera
+    _check(checks, "intrinsics RMS", intr.rms_px, thresholds.rms_px_max, unit="px")
+    if intr.holdout is not None:
+        _check(checks, "intrinsics held-out RMS", intr.holdout.holdout_rms_px, thresholds.holdout_rms_px_max, unit="px")
+    _check(checks, "corner coverage", intr.coverage, thresholds.coverage_min, kind="min")
+    _check(checks, "focal length σ/f", max(intr.sigma_of("fx_px") / cam.fx_px, intr.sigma_of("fy_px") / cam.fy_px),
+           thresholds.focal_sigma_rel_max)
+
+    # 2. camera pose in the rig → T_head_cam
+    off_path, on_path = images / "rig" / "laser_off.png", images / "rig" / "laser_on.png"
+    off = load_image(off_path)
+    on = load_image(on_path)
+    X, Q = [], []
+    for tp in rig_model.targets:
+        d = detect_corners(off, tp.target, name=f"{off_path.name} ({tp.name})", path=str(off_path))
+        X.append(tp.corners_rig()[d.ids])
+        Q.append(d.corners_px)
+    pose = estimate_pose(np.vstack(X), np.vstack(Q), cam, what=str(off_path))
+    T_rig_cam = invert(pose.T_cam_obj)
+    T_head_cam = invert(np.asarray(rig_model.mount["T_rig_head"])) @ T_rig_cam
+    _check(checks, "rig pose RMS", pose.rms_px, thresholds.rig_pose_rms_px_max, unit="px")
+
+    # 3. laser plane
+    lp = calibrate_laser_plane(on, off, cam, pose, rig_model.targets, names=(str(on_path), str(off_path)))
+    _check(checks, "laser plane RMS", lp.rms_m, thresholds.plane_rms_m_max, unit="m")
+    _check(checks, "laser plane normal σ", np.degrees(lp.normal_sigma_rad), thresholds.plane_normal_sigma_deg_max, unit="deg")
+    _check(checks, "laser plane offset σ", lp.offset_sigma_m, thresholds.plane_offset_sigma_m_max, unit="m")
+
+    # 4. head geometry from the head scan (through the camera port, in air)
+    head_meta = meta.get("head_scan")
+    head_res = None
+    if head_meta:
+        fixture = load_head_fixture(head_meta["fixture"])
+        obs = []
+        for fr in head_meta["frames"]:
+            p = images / "head" / fr["file"]
+            try:
+                d = detect_corners(load_image(p), fixture.target, name=p.name, path=str(p))
+                corners = np.full((len(fixture.target.corners_board()), 2), 0.0)
+                vis = np.zeros(len(corners), dtype=bool)
+                corners[d.ids] = d.corners_px
+                vis[d.ids] = True
+            except CalibrationError:
+                corners, vis = None, None
+            obs.append(HeadObservation(int(fr["step"]), int(fr["direction"]), corners, vis, p.name))
+        port = dev.camera_port_model(1.0)
+        head_res = calibrate_head(dev, fixture, obs, T_head_cam=T_head_cam, camera=cam, port=port)
+        hd = head_res.to_dict()
+        _check(checks, "head scan RMS", float(hd.get("rms_m", 0.0)), thresholds.head_rms_m_max, unit="m")
+        _check(checks, "gear backlash", float(hd.get("backlash_deg", 0.0)) * 60.0, thresholds.backlash_arcmin_max, unit="arcmin")
+
+    # 5. calibration file, verdict, report
+    laser_section = {"frame": "cam", "normal": lp.normal_cam.tolist(), "offset_m": lp.offset_cam_m,
+                     "sigma_normal_rad": lp.normal_sigma_rad, "sigma_offset_m": lp.offset_sigma_m,
+                     "rms_m": lp.rms_m, "n_points": lp.n_points}
+    cal = calibration_from_intrinsics(intr, serial_number=serial, device=dev, target=target.to_dict(),
+                                      images_rejected=det.rejected, command_line=command_line,
+                                      laser_plane=laser_section)
+    doc = cal.to_dict()
+    doc["T_head_cam"] = {"source": "calibration:station", "matrix": T_head_cam.tolist()}
+    if head_res is not None:
+        hd = head_res.to_dict()
+        doc["head"] = {"source": "calibration:station", "axis_body": list(hd["axis_body"]),
+                       "axis_point_body_m": list(hd["axis_point_body_m"]), "zero_offset_deg": float(hd["zero_offset_deg"]),
+                       "T_body_head0": np.asarray(dev.head.T_body_head0).tolist()}
+        doc["stepper"]["backlash_arcmin"] = float(hd["backlash_deg"]) * 60.0
+        doc["stepper"]["source"] = "calibration:station (backlash); device_profile (constants)"
+    passed = all(c["pass"] for c in checks)
+    figures.update({"intrinsics_rms_px": intr.rms_px, "rig_pose_rms_px": pose.rms_px,
+                    "laser_plane_normal_sigma_deg": float(np.degrees(lp.normal_sigma_rad)),
+                    "laser_plane_offset_sigma_m": lp.offset_sigma_m, "laser_plane_rms_m": lp.rms_m})
+    doc["provenance"]["figures"].update(figures)
+    doc["provenance"]["notes"] = list(doc["provenance"].get("notes", [])) + [
+        f"station verdict: {'PASS' if passed else 'FAIL'} ({sum(c['pass'] for c in checks)}/{len(checks)} checks)"]
+    from ulscal.calib.calfile import Calibration, validate_calibration
+
+    validate_calibration(doc, require_checksum=False)
+    cal = Calibration(doc)
+    write_calibration(out_path, cal)
+    res = StationResult(cal, checks, passed, figures, seconds=time.perf_counter() - t0)
+    res.figures["head"] = head_res.to_dict() if head_res is not None else None
+    res.figures["laser_plane"] = lp.to_dict(T_head_cam)
+    res.figures["T_head_cam"] = T_head_cam.tolist()
+    if report_dir is not None:
+        res.report_dir = _write_station_report(Path(report_dir), intr, det, lp, head_res, checks, passed, res)
+    return res
+
+
+def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, passed, res) -> Path:
+    """HTML + JSON report: the intrinsics sections plus the station's checks and laser/head figures."""
+    from ulscal.calib.report import write_intrinsics_report
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    write_intrinsics_report(report_dir, intr, detection_rejected=det.rejected)
+    station = {"verdict": "PASS" if passed else "FAIL", "checks": checks, "laser_plane": lp.to_dict(),
+               "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds}
+    (report_dir / "station.json").write_text(json.dumps(station, indent=1, default=_plain))
+    rows = "".join(f"<tr><td>{c['check']}</td><td>{c['value']:.6g} {c['unit']}</td><td>{'≤' if c['kind']=='max' else '≥'} "
+                   f"{c['limit']:.6g}</td><td style='color:{'green' if c['pass'] else 'red'}'>{'pass' if c['pass'] else 'FAIL'}</td></tr>"
+                   for c in checks)
+    html_path = report_dir / "report.html"
+    html = html_path.read_text()
+    block = (f"<h2>Station verdict: {'PASS' if passed else 'FAIL'}</h2><table border=1 cellpadding=4>"
+             f"<tr><th>check</th><th>value</th><th>limit</th><th>result</th></tr>{rows}</table>"
+             f"<h2>Laser plane</h2><pre>{json.dumps(lp.to_dict(), indent=1, default=_plain)}</pre>")
+    if head_res is not None:
+        block += f"<h2>Head geometry</h2><pre>{json.dumps(head_res.to_dict(), indent=1, default=_plain)}</pre>"
+    html = html.replace("<body>", "<body>" + block, 1) if "<body>" in html else block + html
+    html_path.write_text(html)
+    return report_dir
+
+
+def _plain(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if hasattr(x, "__dataclass_fields__"):
+        return asdict(x)
+    raise TypeError(type(x))

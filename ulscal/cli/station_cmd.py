@@ -1,0 +1,81 @@
+"""`ulscal calibrate station`: the factory station, on real station images or on the virtual scanner."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+STATION_HELP = """\
+Run the factory calibration station on a station folder:
+
+  DIR/station.json     {"schema": "ulscal.station/1", "board_target": "chessboard:9x6:30mm",
+                        "head_scan": {"fixture": NAME, "frames": [{"file", "step", "direction"}]}}
+  DIR/boards/*.png     views of a planar board (intrinsics)
+  DIR/rig/laser_off.png, DIR/rig/laser_on.png    the back plate in the rig (T_head_cam, laser plane)
+  DIR/head/*.png       the assembled scanner in its head fixture (axis, zero offset, backlash)
+
+With --sim the folder is first rendered on the virtual scanner of --device. Writes the
+calibration file (only when every step ran), prints the verdict, writes the report with --report.
+Exit code: 0 pass, 1 fail (a check out of its limit), 2 bad input."""
+
+
+def add_station_parser(stages) -> None:
+    import argparse
+
+    s = stages.add_parser("station", help="the whole factory station: intrinsics, T_head_cam, laser plane, head axis",
+                          description=STATION_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--images", metavar="DIR", help="station folder (with --sim: where to render it; default OUT's folder/station_images)")
+    s.add_argument("--rig", metavar="NAME|PATH", help="calibration rig model (default: the station.json's, or calibration_rig_DEVICE)")
+    s.add_argument("--device", default="uls100", metavar="NAME|PATH",
+                   help="device profile: serial number, port/window geometry and stepper constants (default: %(default)s)")
+    s.add_argument("--serial", metavar="SN", help="serial number (default: the station's or the device profile's)")
+    s.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (JSON)")
+    s.add_argument("--report", metavar="DIR", help="write report.html / report.json with plots into DIR")
+    s.add_argument("--sim", action="store_true", help="render the station images on the virtual scanner first")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated station (default: %(default)s)")
+    s.add_argument("--thresholds", metavar="JSON", help="file of pass/fail limits overriding the defaults "
+                   "(keys: rms_px_max, holdout_rms_px_max, coverage_min, focal_sigma_rel_max, rig_pose_rms_px_max, "
+                   "plane_rms_m_max, plane_normal_sigma_deg_max, plane_offset_sigma_m_max, head_rms_m_max, backlash_arcmin_max)")
+    s.add_argument("--json", action="store_true", help="print the verdict and figures as JSON on stdout")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars")
+    s.set_defaults(func=run_station_cmd)
+
+
+def run_station_cmd(args) -> int:
+    from pathlib import Path
+
+    from ulscal.calib.station import Thresholds, run_station, simulate_station
+    from ulscal.errors import UlscalError
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    images = Path(args.images) if args.images else out.parent / "station_images"
+    try:
+        thresholds = Thresholds()
+        if args.thresholds:
+            thresholds = Thresholds.from_dict(json.loads(Path(args.thresholds).read_text()))
+        if args.sim:
+            print(f"rendering the station on the virtual scanner ({args.device}) into {images}", file=sys.stderr)
+            simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress)
+        res = run_station(images, out, device=args.device, rig=args.rig, report_dir=args.report,
+                          thresholds=thresholds, serial=args.serial, progress=not args.no_progress,
+                          command_line=["ulscal", *sys.argv[1:]])
+    except (UlscalError, OSError, json.JSONDecodeError) as e:
+        print(f"ulscal calibrate station: error: {e}", file=sys.stderr)
+        return 2
+    elapsed = time.perf_counter() - t0
+    verdict = "PASS" if res.passed else "FAIL"
+    if args.json:
+        print(json.dumps({"verdict": verdict, "checks": res.checks, "seconds": elapsed, "calibration": str(out),
+                          "report": str(res.report_dir) if res.report_dir else None,
+                          "laser_plane": res.figures.get("laser_plane"), "head": res.figures.get("head")},
+                         indent=1, default=str))
+    else:
+        w = max(len(c["check"]) for c in res.checks)
+        for c in res.checks:
+            op = "≤" if c["kind"] == "max" else "≥"
+            print(f"  {c['check']:<{w}}  {c['value']:.4g} {c['unit']:<6} {op} {c['limit']:.4g}  {'pass' if c['pass'] else 'FAIL'}")
+        print(f"verdict: {verdict} — calibration {out}" + (f", report {res.report_dir}/report.html" if res.report_dir else "")
+              + f" ({elapsed:.0f} s)")
+    return 0 if res.passed else 1
