@@ -251,6 +251,8 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
                     "laser_plane_normal_sigma_deg": float(np.degrees(lp.normal_sigma_rad)),
                     "laser_plane_offset_sigma_m": lp.offset_sigma_m, "laser_plane_rms_m": lp.rms_m})
     doc["provenance"]["figures"].update(figures)
+    doc["provenance"]["verdict"] = "PASS" if passed else "FAIL"
+    doc["provenance"]["checks"] = checks
     doc["provenance"]["notes"] = list(doc["provenance"].get("notes", [])) + [
         f"station verdict: {'PASS' if passed else 'FAIL'} ({sum(c['pass'] for c in checks)}/{len(checks)} checks)"]
     from ulscal.calib.calfile import Calibration, validate_calibration

@@ -1,0 +1,83 @@
+"""The factory station on the virtual scanner: verdict, recovered geometry, bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from ulscal.calib.calfile import read_calibration
+from ulscal.calib.errors import CalibrationError
+from ulscal.calib.station import run_station, simulate_station
+from ulscal.cli.main import main
+from ulscal.geometry.transforms import rotation_angle
+from ulscal.scanner.device import load_device
+
+
+@pytest.fixture(scope="module")
+def station(tmp_path_factory):
+    d = tmp_path_factory.mktemp("station")
+    return simulate_station("uls100", d / "images", n_boards=10, seed=5, progress=False)
+
+
+def test_station_passes_and_recovers_the_device(station, tmp_path):
+    out = tmp_path / "cal.json"
+    res = run_station(station, out, device="uls100", report_dir=tmp_path / "report", progress=False)
+    assert res.passed, [c for c in res.checks if not c["pass"]]
+    dev = load_device("uls100")
+    cal = read_calibration(out, expect_serial=dev.serial_number)
+    d = cal.to_dict()
+    assert d["provenance"]["verdict"] == "PASS"
+    # intrinsics
+    assert cal.camera.fx_px == pytest.approx(dev.camera.fx_px, rel=1e-3)
+    assert cal.camera.cy_px == pytest.approx(dev.camera.cy_px, abs=1.0)
+    # T_head_cam from the rig mounting
+    T = np.array(d["T_head_cam"]["matrix"])
+    assert np.linalg.norm(T[:3, 3] - dev.T_head_cam[:3, 3]) < 0.5e-3
+    assert np.degrees(rotation_angle(T[:3, :3].T @ dev.T_head_cam[:3, :3])) < 0.05
+    # laser plane (camera frame) against the truth, within 3σ
+    lp = d["laser_plane"]
+    n_true = dev.T_cam_laser[:3, 1] * np.sign(dev.T_cam_laser[0, 1])
+    ang = np.arccos(min(1.0, float(np.dot(lp["normal"], n_true))))
+    assert ang < 3 * lp["sigma_normal_rad"]
+    # head axis and backlash
+    h = d["head"]
+    assert np.degrees(np.arccos(min(1.0, float(np.dot(h["axis_body"], dev.head.axis_body))))) < 0.1
+    assert d["stepper"]["backlash_arcmin"] == pytest.approx(dev.head.backlash_arcmin, abs=0.5)
+    assert (tmp_path / "report" / "report.html").exists()
+    assert json.loads((tmp_path / "report" / "station.json").read_text())["verdict"] == "PASS"
+
+
+def test_failing_thresholds_give_exit_code_1(station, tmp_path):
+    thr = tmp_path / "thr.json"
+    thr.write_text(json.dumps({"rms_px_max": 0.001}))
+    rc = main(["calibrate", "station", "--images", str(station), "--out", str(tmp_path / "cal.json"),
+               "--thresholds", str(thr), "--no-progress"])
+    assert rc == 1
+    assert read_calibration(tmp_path / "cal.json").to_dict()["provenance"]["verdict"] == "FAIL"
+
+
+def test_no_laser_in_laser_on_image_is_refused_without_a_file(station, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(station, bad)
+    shutil.copy(bad / "rig" / "laser_off.png", bad / "rig" / "laser_on.png")
+    out = tmp_path / "cal.json"
+    with pytest.raises(CalibrationError, match="no laser line"):
+        run_station(bad, out, device="uls100", progress=False)
+    assert not out.exists()
+    rc = main(["calibrate", "station", "--images", str(bad), "--out", str(out), "--no-progress"])
+    assert rc == 2 and not out.exists()
+
+
+def test_missing_station_file_and_bad_boards(station, tmp_path):
+    with pytest.raises(CalibrationError, match="station.json"):
+        run_station(tmp_path, tmp_path / "cal.json", device="uls100", progress=False)
+    bad = tmp_path / "bad"
+    shutil.copytree(station, bad)
+    (bad / "boards" / "board_00.png").write_bytes(b"not an image")
+    (bad / "boards" / "board_01.png").write_bytes(np.zeros(10, np.uint8).tobytes())
+    res = run_station(bad, tmp_path / "cal.json", device="uls100", progress=False)
+    rejected = res.calibration.to_dict()["provenance"]["images_rejected"]
+    assert "board_00.png" in rejected and "board_01.png" in rejected
+    assert not (tmp_path / "nothing.json").exists()
+    assert not any(p.suffix == ".tmp" for p in tmp_path.iterdir())
