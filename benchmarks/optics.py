@@ -10,30 +10,21 @@ Usage: python benchmarks/optics.py [--points N] [--repeats R]
 
 from __future__ import annotations
 
-import os
+import sys
+from pathlib import Path
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import best_time  # noqa: E402  (sets one thread per library before numpy loads)
 
 import argparse
 import json
 import platform
-import time
 
 import numpy as np
 
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
 from ulscal.optics.flatport import FlatPort, PortLayer
-
-
-def best_time(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main(argv=None) -> dict:

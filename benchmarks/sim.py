@@ -10,14 +10,14 @@ Best of several repeats on one core. Usage: python benchmarks/sim.py [--repeats 
 
 from __future__ import annotations
 
-import os
+import sys
+from pathlib import Path
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import best_time  # noqa: E402  (sets one thread per library before numpy loads)
 
 import argparse
 import json
-import time
 
 import numpy as np
 
@@ -26,14 +26,8 @@ from ulscal.sim.scene import Scene
 from ulscal.sim.stripe import VirtualScanner
 
 
-def best_time(fn, repeats: int) -> float:
-    fn()  # warm-up (imports, caches)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+def best_time_w(fn, repeats):
+    return best_time(fn, repeats, warmup=True)
 
 
 def main(argv=None) -> dict:
@@ -45,8 +39,8 @@ def main(argv=None) -> dict:
         dev = load_device(name)
         vs = VirtualScanner(dev, Scene.wall(1.0, yaw_deg=10.0))
         rng = np.random.default_rng(0)
-        t_gt = best_time(lambda: vs.render(0, 1, rng=rng), args.repeats)
-        t_nogt = best_time(lambda: vs.render(0, 1, rng=rng, ground_truth=False), args.repeats)
+        t_gt = best_time_w(lambda: vs.render(0, 1, rng=rng), args.repeats)
+        t_nogt = best_time_w(lambda: vs.render(0, 1, rng=rng, ground_truth=False), args.repeats)
         out[f"stripe_{name}"] = {
             "image_px": [dev.camera.width_px, dev.camera.height_px],
             "frames_per_s_with_ground_truth": 1.0 / t_gt, "seconds_per_frame_with_ground_truth": t_gt,
@@ -57,7 +51,7 @@ def main(argv=None) -> dict:
             from ulscal.sim.targets_render import render_rig_image
 
             rig = load_jig(f"calibration_rig_{name}")
-            t_rig = best_time(lambda: render_rig_image(dev, rig, rng=np.random.default_rng(0)), args.repeats)
+            t_rig = best_time_w(lambda: render_rig_image(dev, rig, rng=np.random.default_rng(0)), args.repeats)
             out[f"rig_{name}"] = {"images_per_s": 1.0 / t_rig, "seconds_per_image": t_rig}
         except (ImportError, FileNotFoundError, KeyError, ValueError) as e:
             out[f"rig_{name}"] = {"skipped": str(e)}

@@ -6,6 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ulscal.geometry.rays import distance_point_to_line
+
 from ulscal.errors import DegenerateGeometryError, ShapeError
 from ulscal.optics.flatport import FlatPort, PortLayer
 
@@ -51,11 +53,6 @@ def test_agrees_with_independent_reference_vectors():
     assert n_checked >= 100
 
 
-def point_to_ray_distance(p, o, d):
-    w = p - o
-    return np.linalg.norm(w - np.sum(w * d, -1)[..., None] * d, axis=-1)
-
-
 def test_round_trips_over_random_tilted_ports():
     rng = np.random.default_rng(2024)
     worst_dir, worst_miss = 0.0, 0.0
@@ -77,7 +74,7 @@ def test_round_trips_over_random_tilted_ports():
         assert ok3.all()
         o3, d3, ok4 = port.back_project(v3)
         assert ok4.all()
-        worst_miss = max(worst_miss, np.max(point_to_ray_distance(q, o3, d3)))
+        worst_miss = max(worst_miss, np.max(distance_point_to_line(q, o3, d3)))
     assert worst_dir < 1e-12, worst_dir      # rad
     assert worst_miss < 1e-9, worst_miss     # m
 
@@ -134,7 +131,7 @@ def test_on_axis_and_near_grazing():
     assert ok2.all()
     np.testing.assert_allclose(v2, v, atol=1e-11)
     o2, d2, _ = port.back_project(v2)
-    assert np.max(point_to_ray_distance(p, o2, d2)) < 1e-9
+    assert np.max(distance_point_to_line(p, o2, d2)) < 1e-9
 
 
 def test_unreachable_points_are_reported_not_nan():

@@ -4,6 +4,8 @@ foundation issue: ≥ 10^4 seeded cases, ports tilted up to 5°, 1–2 layers)."
 import numpy as np
 import pytest
 
+from ulscal.geometry.rays import distance_point_to_line
+
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
 from ulscal.optics.flatport import FlatPort, PortLayer
@@ -24,11 +26,6 @@ def random_port(rng):
     return FlatPort(normal, rng.uniform(0.002, 0.03), layers, rng.uniform(1.329, 1.345))
 
 
-def point_to_ray_distance(p, o, d):
-    w = p - o
-    return np.linalg.norm(w - np.sum(w * d, -1)[..., None] * d, axis=-1)
-
-
 @pytest.mark.parametrize("cam", CAMERAS, ids=["uls100", "wide"])
 def test_pixel_round_trip_whole_fov(cam):
     rng = np.random.default_rng(99)
@@ -45,7 +42,7 @@ def test_pixel_round_trip_whole_fov(cam):
         # the other direction: points in the field of view → pixel → ray through the point
         o2, d2, ok3 = rc.pixel_to_water_ray(q2)
         assert ok3.all()
-        worst_m = max(worst_m, np.max(point_to_ray_distance(p, o2, d2)))
+        worst_m = max(worst_m, np.max(distance_point_to_line(p, o2, d2)))
         n_cases += len(q)
     assert n_cases >= 10_000
     assert worst_px < 1e-6, worst_px

@@ -68,6 +68,7 @@ import numpy as np
 
 from ulscal.calib.errors import CalibrationFileError, SerialNumberMismatch
 from ulscal.camera.pinhole import CameraModel
+from ulscal.io.files import atomic_write_bytes, to_plain
 
 __all__ = [
     "SCHEMA",
@@ -138,21 +139,7 @@ class Calibration:
 
 
 # =============================================================================== building
-def _plain(x):
-    """numpy scalars/arrays → Python floats/ints/lists (recursively)."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x)
-    return x
+_plain = to_plain
 
 
 def make_provenance(*, images_used=(), images_rejected=None, figures=None, target=None, command_line=None,
@@ -520,22 +507,7 @@ def canonical_checksum(doc: dict) -> str:
     return hashlib.sha256(_canonical_bytes(doc)).hexdigest()
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    d = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+_atomic_write_bytes = atomic_write_bytes
 
 
 def write_calibration(path, cal) -> Calibration:

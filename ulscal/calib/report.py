@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ulscal.io.files import to_plain
+
 __all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report"]
 
 
@@ -62,19 +64,7 @@ def _png(fig) -> bytes:
 
 
 def _plain(x):
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+    return to_plain(x, nonfinite="null")
 
 
 class Section:

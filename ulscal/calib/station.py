@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ulscal import __version__
 from ulscal.calib.errors import CalibrationError
+from ulscal.io.files import to_plain
 
 __all__ = ["Thresholds", "StationResult", "simulate_station", "run_station", "STATION_SCHEMA"]
 
@@ -90,7 +90,8 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
     from ulscal.scanner.kinematics import HeadKinematics
-    from ulscal.sim.output import atomic_write_text, write_png
+    from ulscal.io.files import atomic_write_text
+    from ulscal.sim.output import write_png
     from ulscal.sim.rig import render_rig_pair
     from ulscal.sim.targets_render import random_board_poses, render_target_view
 
@@ -138,7 +139,6 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     CalibrationError
         Missing or bad input (names the file and what to do); no calibration file is written.
     """
-    import cv2
 
     from ulscal.calib.calfile import calibration_from_intrinsics, write_calibration
     from ulscal.calib.detect import detect_corners, detect_folder, load_image
@@ -147,7 +147,7 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     from ulscal.calib.intrinsics import calibrate_intrinsics
     from ulscal.calib.laser_plane import calibrate_laser_plane
     from ulscal.cli.sim_cmd import parse_target
-    from ulscal.geometry.transforms import invert, rotation_angle
+    from ulscal.geometry.transforms import invert
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
 
@@ -277,7 +277,7 @@ def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, pas
     write_intrinsics_report(report_dir, intr, detection_rejected=det.rejected)
     station = {"verdict": "PASS" if passed else "FAIL", "checks": checks, "laser_plane": lp.to_dict(),
                "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds}
-    (report_dir / "station.json").write_text(json.dumps(station, indent=1, default=_plain))
+    (report_dir / "station.json").write_text(json.dumps(to_plain(station), indent=1))
     rows = "".join(f"<tr><td>{c['check']}</td><td>{c['value']:.6g} {c['unit']}</td><td>{'≤' if c['kind']=='max' else '≥'} "
                    f"{c['limit']:.6g}</td><td style='color:{'green' if c['pass'] else 'red'}'>{'pass' if c['pass'] else 'FAIL'}</td></tr>"
                    for c in checks)
@@ -285,19 +285,9 @@ def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, pas
     html = html_path.read_text()
     block = (f"<h2>Station verdict: {'PASS' if passed else 'FAIL'}</h2><table border=1 cellpadding=4>"
              f"<tr><th>check</th><th>value</th><th>limit</th><th>result</th></tr>{rows}</table>"
-             f"<h2>Laser plane</h2><pre>{json.dumps(lp.to_dict(), indent=1, default=_plain)}</pre>")
+             f"<h2>Laser plane</h2><pre>{json.dumps(to_plain(lp.to_dict()), indent=1)}</pre>")
     if head_res is not None:
-        block += f"<h2>Head geometry</h2><pre>{json.dumps(head_res.to_dict(), indent=1, default=_plain)}</pre>"
+        block += f"<h2>Head geometry</h2><pre>{json.dumps(to_plain(head_res.to_dict()), indent=1)}</pre>"
     html = html.replace("<body>", "<body>" + block, 1) if "<body>" in html else block + html
     html_path.write_text(html)
     return report_dir
-
-
-def _plain(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if hasattr(x, "__dataclass_fields__"):
-        return asdict(x)
-    raise TypeError(type(x))

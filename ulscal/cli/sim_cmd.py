@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -189,7 +188,8 @@ def run_boards(args) -> int:
 
     from ulscal.optics.water import Water
     from ulscal.scanner.device import load_device
-    from ulscal.sim.output import atomic_write_text, write_png
+    from ulscal.io.files import atomic_write_text
+    from ulscal.sim.output import write_png
     from ulscal.sim.targets_render import random_board_poses, render_target_view
 
     dev = load_device(args.device)
@@ -221,7 +221,8 @@ def run_boards(args) -> int:
 def run_rig(args) -> int:
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
-    from ulscal.sim.output import atomic_write_text, write_png
+    from ulscal.io.files import atomic_write_text
+    from ulscal.sim.output import write_png
 
     dev = load_device(args.device)
     rig = load_jig(args.rig or f"calibration_rig_{dev.name}")

@@ -19,13 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_png", "atomic_write_text", "ScanWriter", "read_scan"]
+from ulscal.io.files import atomic_write_text, to_plain
 
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+__all__ = ["write_png", "ScanWriter", "read_scan"]
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -38,14 +34,6 @@ def write_png(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(tmp), image):
         raise OSError(f"could not write {path}")
     os.replace(tmp, path)
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
 class ScanWriter:
@@ -83,7 +71,7 @@ class ScanWriter:
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, self.out / "ground_truth.npz")
         manifest = {**self.header, "frames": self.frames, "ground_truth": "ground_truth.npz"}
-        atomic_write_text(self.out / "manifest.json", json.dumps(manifest, indent=1, default=_jsonable))
+        atomic_write_text(self.out / "manifest.json", json.dumps(to_plain(manifest), indent=1))
         return self.out / "manifest.json"
 
 

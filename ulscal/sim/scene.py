@@ -149,7 +149,6 @@ class Scene:
 
         o = np.asarray(o, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(d, dtype=np.float64).reshape(-1, 3)
-        n = o.shape[0]
         rays = o3d.core.Tensor(np.hstack([o, d]).astype(np.float32))
         ans = self._rc.cast_rays(rays)
         tri = ans["primitive_ids"].numpy().astype(np.int64)
