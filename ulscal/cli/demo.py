@@ -9,10 +9,13 @@ Stages that exist today:
    (``flatport_demo.json``, ``flatport_error.png``);
 2. the virtual scanner: the factory rig images (laser off and on, in air) with their true
    corners, and an underwater sector scan of the test jig through both ports with the exact
-   ground truth of every stripe row (``virtual_scanner/``, ``scan_ground_truth.png``).
+   ground truth of every stripe row (``virtual_scanner/``, ``scan_ground_truth.png``);
+3. the factory calibration station on the virtual scanner: board views, rig images and a head
+   scan rendered, then calibrated blind (intrinsics, T_head_cam, laser plane, head axis and
+   backlash), checked against the truth, verdict, ``calibration/cal.json`` and its report.
 
-Calibration, stripe-to-cloud reconstruction, capture over the wire protocol and the jig report
-are later stages; the demo lists them as not yet built rather than pretending.
+Stripe-to-cloud reconstruction, capture over the wire protocol and the jig report are later
+stages; the demo lists them as not yet built rather than pretending.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import numpy as np
 
 from ulscal import __version__
 
-NOT_YET = ["factory calibration", "stripe extraction and triangulation to clouds",
+NOT_YET = ["stripe extraction and triangulation to clouds",
            "wire protocol, firmware emulator and capture", "jig registration and measurement report"]
 
 
@@ -62,7 +65,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     hfov, vfov = cam.fov_deg()
     print(f"ulscal {__version__} demo — device {device} ({cam.width_px}×{cam.height_px}, "
           f"{hfov:.0f}°×{vfov:.0f}° in air), water {temperature_c} °C, {salinity_psu} PSU, n = {n_w:.5f}")
-    print("stage 1/2: refraction-aware camera model")
+    print("stage 1/3: refraction-aware camera model")
 
     u, v = np.meshgrid(np.arange(0, cam.width_px, 4.0), np.arange(0, cam.height_px, 4.0))
     q = np.stack([u, v], axis=-1)
@@ -107,6 +110,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
           f"({summary['scaled_pinhole_error_at_1m']['max_lateral_mm']:.1f} mm at 1 m) at the image corners")
     print(f"  wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
     summary["virtual_scanner"] = _virtual_scanner_stage(out, device, water)
+    summary["calibration"] = _calibration_stage(out, device)
     (out / "demo.json").write_text(json.dumps(summary, indent=2))
     print(f"summary: {out / 'demo.json'}")
     print("not built yet: " + "; ".join(NOT_YET))
@@ -125,7 +129,7 @@ def _virtual_scanner_stage(out: Path, device: str, water) -> dict:
     from ulscal.sim.rig import render_rig_pair
     from ulscal.sim.stripe import VirtualScanner
 
-    print("stage 2/2: virtual scanner (physically based frames with exact ground truth)")
+    print("stage 2/3: virtual scanner (physically based frames with exact ground truth)")
     vs_dir = out / "virtual_scanner"
     (vs_dir / "rig").mkdir(parents=True, exist_ok=True)
     dev = load_device(device)
@@ -157,6 +161,43 @@ def _virtual_scanner_stage(out: Path, device: str, water) -> dict:
     return {"rig": {"name": rig.name, "true_corners": n_corners, "true_stripe_rows": int(on.gt.rows.size)},
             "scan": {"frames": int(steps.size), "true_points": int(P.shape[0]), "range_m": [float(R.min()), float(R.max())],
                      "exposure_us": exposure}}
+
+
+def _calibration_stage(out: Path, device: str) -> dict:
+    """Stage 3: the factory station on the virtual scanner, and its errors against the truth."""
+    from ulscal.calib.station import run_station, simulate_station
+    from ulscal.geometry.transforms import rotation_angle
+    from ulscal.scanner.device import load_device
+
+    print("stage 3/3: factory calibration station on the virtual scanner")
+    cdir = out / "calibration"
+    images = simulate_station(device, cdir / "station_images", seed=0)
+    res = run_station(images, cdir / "cal.json", device=device, report_dir=cdir / "report", progress=False)
+    dev = load_device(device)
+    cal = res.calibration.to_dict()
+    intr = cal["intrinsics"]
+    T = np.array(cal["T_head_cam"]["matrix"])
+    n_true = dev.T_cam_laser[:3, 1] * np.sign(dev.T_cam_laser[0, 1])
+    lp = cal["laser_plane"]
+    errors = {
+        "fx_rel": intr["fx_px"] / dev.camera.fx_px - 1.0, "fy_rel": intr["fy_px"] / dev.camera.fy_px - 1.0,
+        "cx_px": intr["cx_px"] - dev.camera.cx_px, "cy_px": intr["cy_px"] - dev.camera.cy_px,
+        "T_head_cam_mm": float(np.linalg.norm(T[:3, 3] - dev.T_head_cam[:3, 3]) * 1e3),
+        "T_head_cam_deg": float(np.degrees(rotation_angle(T[:3, :3].T @ dev.T_head_cam[:3, :3]))),
+        "laser_normal_deg": float(np.degrees(np.arccos(min(1.0, float(np.dot(lp["normal"], n_true)))))),
+        "laser_offset_mm": float((lp["offset_m"] - n_true @ dev.T_cam_laser[:3, 3]) * 1e3),
+        "head_axis_deg": float(np.degrees(np.arccos(min(1.0, float(np.dot(cal["head"]["axis_body"], dev.head.axis_body)))))),
+        "backlash_arcmin": cal["stepper"]["backlash_arcmin"] - dev.head.backlash_arcmin,
+    }
+    verdict = "PASS" if res.passed else "FAIL"
+    print(f"  verdict {verdict} ({sum(c['pass'] for c in res.checks)}/{len(res.checks)} checks), "
+          f"RMS {intr['rms_px']:.3f} px, laser plane σ {np.degrees(lp['sigma_normal_rad']):.4f}° / "
+          f"{lp['sigma_offset_m'] * 1e3:.3f} mm -> {cdir / 'cal.json'}, report {cdir / 'report' / 'report.html'}")
+    print("  errors against the virtual device's truth: "
+          f"fx {errors['fx_rel'] * 100:+.3f} %, T_head_cam {errors['T_head_cam_mm']:.2f} mm / {errors['T_head_cam_deg']:.3f}°, "
+          f"laser normal {errors['laser_normal_deg']:.4f}°, offset {errors['laser_offset_mm']:+.3f} mm, "
+          f"head axis {errors['head_axis_deg']:.3f}°, backlash {errors['backlash_arcmin']:+.2f}′")
+    return {"verdict": verdict, "checks": res.checks, "errors_vs_truth": errors, "file": str(cdir / "cal.json")}
 
 
 def _plot_cloud(path: Path, P, R, device: str) -> None:
