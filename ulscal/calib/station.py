@@ -85,7 +85,7 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
     from tqdm import tqdm
 
     from ulscal.calib.head import load_head_fixture, plan_head_scan
-    from ulscal.cli.sim_cmd import parse_target
+    from ulscal.jigs.targets import target_from_spec as parse_target
     from ulscal.geometry.transforms import invert
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
@@ -146,7 +146,7 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
     from ulscal.calib.intrinsics import calibrate_intrinsics
     from ulscal.calib.laser_plane import calibrate_laser_plane
-    from ulscal.cli.sim_cmd import parse_target
+    from ulscal.jigs.targets import target_from_spec as parse_target
     from ulscal.geometry.transforms import invert
     from ulscal.jigs.models import load_jig
     from ulscal.scanner.device import load_device
@@ -167,7 +167,10 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     dev = load_device(device)
     serial = serial or meta.get("serial_number") or dev.serial_number
     rig_model = load_jig(rig or meta.get("rig") or f"calibration_rig_{dev.name}")
-    target = parse_target(meta.get("board_target", "chessboard:9x6:30mm"))
+    try:
+        target = parse_target(meta.get("board_target", "chessboard:9x6:30mm"))
+    except ValueError as e:
+        raise CalibrationError(f"{meta_path}: bad board_target {e}") from None
     checks: list = []
     figures: dict = {}
 

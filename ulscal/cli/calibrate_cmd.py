@@ -83,54 +83,15 @@ def _no_stage(parser) -> int:
 
 
 # ----------------------------------------------------------------------------- parsing
-def _mm(text: str, what: str) -> float:
-    t = text.strip().lower()
-    if t.endswith("mm"):
-        t = t[:-2]
-    try:
-        v = float(t)
-    except ValueError:
-        raise ValueError(f"{what} must be a number of millimetres (e.g. 25 or 25mm); got {text!r}") from None
-    if not v > 0:
-        raise ValueError(f"{what} must be > 0 mm; got {text!r}")
-    return v
-
-
-def _pair(text: str, what: str) -> tuple[int, int]:
-    parts = text.lower().split("x")
-    try:
-        a, b = (int(s) for s in parts)
-    except ValueError:
-        raise ValueError(f"{what} must be AxB with two integers (e.g. 9x6); got {text!r}") from None
-    return a, b
-
-
 def parse_target(spec: str):
-    """A target from its CLI spec (module docstring). Raises `CalibrationError` on a bad spec."""
+    """A target from its CLI spec (`ulscal.jigs.targets.target_from_spec`); `CalibrationError` if bad."""
     from ulscal.calib.errors import CalibrationError
-    from ulscal.jigs.targets import ChessboardTarget, CharucoTarget
+    from ulscal.jigs.targets import target_from_spec
 
-    usage = ("use chessboard:COLSxROWS:SQUARE_mm (inner corners, e.g. chessboard:9x6:25mm) or "
-             "charuco:SXxSY:SQUARE_mm:MARKER_mm[:DICT] (squares, e.g. charuco:8x6:30:22:DICT_5X5_100)")
-    parts = spec.split(":")
-    kind = parts[0].strip().lower()
     try:
-        if kind == "chessboard":
-            if len(parts) != 3:
-                raise ValueError("chessboard needs 3 fields")
-            cols, rows = _pair(parts[1], "COLSxROWS")
-            return ChessboardTarget(cols, rows, _mm(parts[2], "SQUARE") / 1000.0)
-        if kind == "charuco":
-            if len(parts) not in (4, 5):
-                raise ValueError("charuco needs 4 or 5 fields")
-            sx, sy = _pair(parts[1], "SXxSY")
-            d = parts[4].strip().upper() if len(parts) == 5 else "DICT_5X5_100"
-            if not d.startswith("DICT_"):
-                d = "DICT_" + d
-            return CharucoTarget(sx, sy, _mm(parts[2], "SQUARE") / 1000.0, _mm(parts[3], "MARKER") / 1000.0, d)
-        raise ValueError(f"unknown target kind {kind!r}")
-    except (ValueError, TypeError) as e:
-        raise CalibrationError(f"bad --target {spec!r}: {e}; {usage}") from None
+        return target_from_spec(spec)
+    except ValueError as e:
+        raise CalibrationError(f"bad --target: {e}") from None
 
 
 def parse_holdout(text: str):

@@ -159,28 +159,13 @@ def add_more_sim_parsers(ss) -> None:
 
 
 def parse_target(spec: str):
-    """A target from ``chessboard:9x6:30mm`` or ``charuco:7x5:40mm:30mm[:DICT_5X5_100]``."""
-    from ulscal.jigs.targets import ChessboardTarget, CharucoTarget
-
-    parts = spec.split(":")
-
-    def mm(x):
-        if not x.endswith("mm"):
-            raise ValueError
-        return float(x[:-2]) * 1e-3
+    """A target from its text spec (`ulscal.jigs.targets.target_from_spec`); exits with the grammar if bad."""
+    from ulscal.jigs.targets import target_from_spec
 
     try:
-        kind = parts[0]
-        nx, ny = (int(v) for v in parts[1].lower().split("x"))
-        if kind == "chessboard" and len(parts) == 3:
-            return ChessboardTarget(nx, ny, mm(parts[2]))
-        if kind == "charuco" and len(parts) in (4, 5):
-            kw = {"dictionary": parts[4]} if len(parts) == 5 else {}
-            return CharucoTarget(nx, ny, mm(parts[2]), mm(parts[3]), **kw)
-    except (ValueError, IndexError):
-        pass
-    raise SystemExit(f"bad target {spec!r}: use chessboard:COLSxROWS:SQUARE_mm (e.g. chessboard:9x6:30mm) "
-                     "or charuco:SXxSY:SQUARE_mm:MARKER_mm[:DICT]")
+        return target_from_spec(spec)
+    except ValueError as e:
+        raise SystemExit(f"bad --target {e}") from None
 
 
 def run_boards(args) -> int:
