@@ -67,6 +67,10 @@ class LaserPlane:
     points_per_plate: dict
     n_rejected: int
     normal_cov: np.ndarray = field(repr=False)
+    points_cam: np.ndarray = field(default=None, repr=False)      # (M, 3) inliers, camera frame
+    residuals_m: np.ndarray = field(default=None, repr=False)     # (M,) signed distances to the plane
+    rows_px: np.ndarray = field(default=None, repr=False)         # (M,) image row of each point
+    plate_index: np.ndarray = field(default=None, repr=False)     # (M,) index into the placements
 
     def in_frame(self, T_dst_cam) -> tuple[np.ndarray, float]:
         """``(normal, offset_m)`` of the plane in another frame (``T_dst_cam`` maps cam → dst)."""
@@ -206,6 +210,8 @@ def calibrate_laser_plane(laser_on, laser_off, camera, rig_pose: PoseEstimate, p
         N = np.asarray(normals)
         cov_n = cov_n + np.cov((N - N.mean(0)).T)
         var_d = var_d + float(np.var(offsets, ddof=1))
+    P_in = p[inl]
     return LaserPlane(n0, float(d0), float(np.sqrt(np.trace(cov_n))), float(np.sqrt(var_d)), float(fit.rms_m),
-                      int(inl.sum()), per_plate, int((~inl).sum()), cov_n)
+                      int(inl.sum()), per_plate, int((~inl).sum()), cov_n, P_in, P_in @ n0 - d0,
+                      q[idx[inl], 1], plate[inl])
 

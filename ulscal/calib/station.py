@@ -289,8 +289,38 @@ def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, pas
     block = (f"<h2>Station verdict: {'PASS' if passed else 'FAIL'}</h2><table border=1 cellpadding=4>"
              f"<tr><th>check</th><th>value</th><th>limit</th><th>result</th></tr>{rows}</table>"
              f"<h2>Laser plane</h2><pre>{json.dumps(to_plain(lp.to_dict()), indent=1)}</pre>")
+    png = _laser_plane_plot(report_dir / "laser_plane_residuals.png", lp)
+    if png is not None:
+        block += (f"<figure><img src='{png.name}' alt='laser-plane residuals'><figcaption>Distance of every "
+                  "stripe point (on the rig plates) from the fitted laser plane, against its image row, per "
+                  "plate; RANSAC outliers are not shown.</figcaption></figure>")
     if head_res is not None:
         block += f"<h2>Head geometry</h2><pre>{json.dumps(to_plain(head_res.to_dict()), indent=1)}</pre>"
     html = html.replace("<body>", "<body>" + block, 1) if "<body>" in html else block + html
     html_path.write_text(html)
     return report_dir
+
+
+def _laser_plane_plot(path: Path, lp):
+    """Laser-plane residuals (mm) against image row, per plate; returns the path or None."""
+    if lp.residuals_m is None or len(lp.residuals_m) == 0:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    names = list(lp.points_per_plate)
+    for k, name in enumerate(names):
+        sel = lp.plate_index == k
+        ax.plot(lp.rows_px[sel], lp.residuals_m[sel] * 1e3, ".", ms=3, label=f"{name} ({int(sel.sum())} points)")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("image row v, px")
+    ax.set_ylabel("distance from the plane, mm")
+    ax.set_title(f"laser plane: RMS {lp.rms_m * 1e3:.3f} mm, normal σ {np.degrees(lp.normal_sigma_rad):.4f}°, "
+                 f"offset σ {lp.offset_sigma_m * 1e3:.3f} mm")
+    ax.legend()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
