@@ -1,0 +1,52 @@
+"""Refracted laser fan: exact triangulation of the virtual scanner's ground truth."""
+
+import numpy as np
+import pytest
+
+from ulscal.laser.fan import LaserFan
+from ulscal.scanner.device import load_device
+from ulscal.sim.scene import Scene
+from ulscal.sim.stripe import VirtualScanner
+
+
+def reconstruct(dev, vs, gt):
+    rc = dev.refractive_camera(vs.n_water)
+    o, d, ok = rc.pixel_to_water_ray(np.column_stack([gt.u_px, gt.rows.astype(float)]))
+    fan = LaserFan(dev.T_cam_laser, dev.laser_window(vs.n_water))
+    p, t, valid = fan.intersect(o, d)
+    return p, valid & ok
+
+
+@pytest.mark.parametrize("name", ["uls100", "wide"])
+def test_noise_free_stripes_triangulate_to_the_truth(name):
+    dev = load_device(name)
+    worst = 0.0
+    for dist, yaw in ((0.3, 0.0), (1.0, 20.0), (3.0, -15.0)):
+        vs = VirtualScanner(dev, Scene.wall(dist, yaw_deg=yaw, size_m=10.0))
+        f = vs.render(0, 1, noise=False)
+        if f.gt.rows.size == 0:
+            continue
+        p, ok = reconstruct(dev, vs, f.gt)
+        assert ok.all()
+        worst = max(worst, float(np.max(np.linalg.norm(p - f.gt.p_cam, axis=1))))
+    assert worst < 1e-5, worst          # 0.01 mm
+
+
+def test_the_dry_plane_is_wrong_for_a_tilted_window():
+    dev = load_device("uls100")
+    vs = VirtualScanner(dev, Scene.wall(1.0))
+    f = vs.render(0, 1, noise=False)
+    rc = dev.refractive_camera(vs.n_water)
+    o, d, _ = rc.pixel_to_water_ray(np.column_stack([f.gt.u_px, f.gt.rows.astype(float)]))
+    p_dry, _, ok = LaserFan(dev.T_cam_laser, None).intersect(o, d)
+    err = np.linalg.norm(p_dry[ok] - f.gt.p_cam[ok], axis=1)
+    assert np.median(err) > 1e-3            # ignoring the window costs millimetres at 1 m
+
+
+def test_rays_that_miss_the_fan_are_invalid_not_nan():
+    dev = load_device("uls100")
+    fan = LaserFan(dev.T_cam_laser, dev.laser_window(1.34))
+    # a ray looking away from the laser's side never crosses the fan
+    d = np.array([[-0.5, 0.0, 1.0]]) / np.hypot(0.5, 1.0)
+    p, t, ok = fan.intersect(np.zeros((1, 3)), d)
+    assert not ok[0] and np.all(np.isfinite(p))
