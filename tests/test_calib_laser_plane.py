@@ -77,3 +77,15 @@ def test_line_on_one_plate_only_is_refused(uls100_rig):
     img[400:] = off.image[400:]        # hide the line on the bottom plate
     with pytest.raises(CalibrationError, match="plate"):
         calibrate_laser_plane(img, off.image, dev.camera, rig_pose(dev, rig, off), rig.targets)
+
+
+def test_wide_rig_12_bit_plane_within_its_uncertainty():
+    # 12-bit images: the stripe threshold must follow the noise of the difference image
+    dev = load_device("wide")
+    rig = load_jig("calibration_rig_wide")
+    off, on = render_rig_pair(dev, rig, seed=0)
+    lp = calibrate_laser_plane(on.image, off.image, dev.camera, rig_pose(dev, rig, off), rig.targets)
+    n, d = true_plane_cam(dev)
+    assert min(lp.points_per_plate.values()) >= 30
+    assert np.arccos(min(1.0, lp.normal_cam @ n)) < 3 * lp.normal_sigma_rad
+    assert abs(lp.offset_cam_m - d) < 3 * lp.offset_sigma_m

@@ -150,7 +150,8 @@ def calibrate_laser_plane(laser_on, laser_off, camera, rig_pose: PoseEstimate, p
         ``T_cam_rig`` and its covariance (from the rig's corners in the laser-off image).
     placements : sequence of TargetPlacement
     threshold_dn : float
-        Minimum stripe peak over the laser-off image.
+        Minimum stripe peak over the laser-off image; raised to 8× the robust noise of the
+        difference image where that is larger.
     point_sigma_m : float, optional
         Expected point noise for the RANSAC threshold (default: from 0.15 px at the mean range).
 
@@ -164,7 +165,12 @@ def calibrate_laser_plane(laser_on, laser_off, camera, rig_pose: PoseEstimate, p
     off = np.asarray(laser_off)
     if on.shape != off.shape:
         raise CalibrationError(f"{names[0]} and {names[1]} differ in size: {on.shape} vs {off.shape}")
-    sat = 255 if on.dtype == np.uint8 else 65535
+    sat = 255 if on.dtype == np.uint8 else int(max(on.max(), off.max()))
+    # The threshold follows the noise of the difference image (robust σ from the MAD): a fixed
+    # DN threshold means nothing across 8- and 12-bit sensors.
+    diff = on.astype(np.float32) - off.astype(np.float32)
+    sigma_dn = 1.4826 * float(np.median(np.abs(diff - np.median(diff))))
+    threshold_dn = max(threshold_dn, 8.0 * sigma_dn)
     prof = detect_stripe(on, off, method="cog", threshold_dn=threshold_dn, half_window_px=5, saturation_dn=sat)
     rows = np.flatnonzero(prof.valid & ~prof.saturated)
     if rows.size < 2 * min_points_per_plate:
