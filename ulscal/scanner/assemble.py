@@ -20,7 +20,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
 from ulscal.geometry.transforms import apply_points, invert, make_transform, R_from_rotvec
 from ulscal.laser.fan import LaserFan
