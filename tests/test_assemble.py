@@ -70,3 +70,34 @@ def test_model_from_a_calibration_file_reproduces_the_device(tmp_path):
     err = np.linalg.norm(cloud.p_body - truth, axis=1)
     # calibrated, not true, parameters: the error is the calibration's, a few tenths of a mm at 1 m
     assert np.median(err) < 2e-3, np.median(err)
+
+
+@pytest.mark.parametrize("name,depth_rms_max_m", [("uls100", 3.5e-3), ("wide", 0.5e-3)])
+def test_noisy_points_and_honest_sigma_at_1m(name, depth_rms_max_m):
+    from ulscal.laser.peaks import detect_stripe
+
+    dev = load_device(name)
+    vs = VirtualScanner(dev, Scene.wall(1.0, yaw_deg=10.0, size_m=8.0))
+    model = ScannerModel.from_device(dev, vs.n_water)
+    frames, profiles = [], []
+    for k, s in enumerate((-200, 0, 200)):
+        f = vs.render(s, 1, rng=np.random.default_rng(k))
+        off = vs.render(s, 1, laser=False, rng=np.random.default_rng(10 + k))
+        diff = f.image.astype(float) - off.image
+        noise = 1.4826 * np.median(np.abs(diff - np.median(diff)))
+        p = detect_stripe(f.image, off.image, method="cog", threshold_dn=max(8.0, 10 * noise))
+        on_truth = np.zeros_like(p.valid)
+        on_truth[f.gt.rows] = True
+        profiles.append((s, 1, p.u_px, p.valid & on_truth))
+        frames.append(f)
+    c = assemble_scan(model, profiles)
+    err = []
+    for k, f in enumerate(frames):
+        sel = c.frame == k
+        truth = dict(zip(f.gt.rows.tolist(), f.gt.p_body))
+        err.append(np.linalg.norm(c.p_body[sel] - np.array([truth[int(r)] for r in c.row_px[sel]]), axis=1))
+    err = np.concatenate(err)
+    assert err.size > 1000
+    assert np.sqrt(np.mean(err**2)) < depth_rms_max_m
+    # the reported 1-σ is honest: 68 ± 5 % of the errors fall within it
+    assert 0.63 <= np.mean(err <= c.sigma_m) <= 0.73

@@ -119,6 +119,9 @@ class Cloud:
         Image row and stripe column of each point.
     range_m : ndarray, shape (N,)
         Distance along the camera ray in water (from the port's outer face).
+    sigma_m : ndarray, shape (N,)
+        1-σ position uncertainty propagated from the stripe-centre noise: ``|∂p/∂u| σ_u``
+        (the stripe noise moves a point along one direction, mostly in depth).
     """
 
     p_body: np.ndarray
@@ -126,6 +129,7 @@ class Cloud:
     row_px: np.ndarray
     u_px: np.ndarray
     range_m: np.ndarray
+    sigma_m: np.ndarray
 
 
 def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = True) -> Cloud:
@@ -134,9 +138,11 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
     Parameters
     ----------
     model : ScannerModel
-    profiles : iterable of (step, direction, u_px, valid)
+    profiles : iterable of (step, direction, u_px, valid[, sigma_u_px])
         Per frame: step index, approach direction (±1), stripe columns per row (H,) and their
-        validity (H,) — e.g. `ulscal.laser.peaks.StripeProfile` fields.
+        validity (H,) — e.g. `ulscal.laser.peaks.StripeProfile` fields — and optionally the
+        per-row stripe noise (H,) in px; else it is estimated from the stripe's own smoothness
+        (`ulscal.laser.noise.stripe_noise_px`).
     compensate_backlash : bool
         Use the approach direction (True) or ignore the backlash (False).
 
@@ -145,24 +151,33 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
     Cloud
     """
     kin = model.kinematics if compensate_backlash else replace(model.kinematics, backlash_deg=0.0)
-    pts, frames, rows, us, ranges = [], [], [], [], []
-    for k, (step, direction, u_px, valid) in enumerate(profiles):
+    from ulscal.laser.noise import stripe_noise_px
+
+    pts, frames, rows, us, ranges, sigmas = [], [], [], [], [], []
+    du = 0.01
+    for k, prof in enumerate(profiles):
+        step, direction, u_px, valid = prof[:4]
         u_px = np.asarray(u_px, dtype=float)
-        r = np.flatnonzero(np.asarray(valid, dtype=bool))
+        valid = np.asarray(valid, dtype=bool)
+        sig_u = np.asarray(prof[4], dtype=float) if len(prof) > 4 else stripe_noise_px(u_px, valid)
+        r = np.flatnonzero(valid)
         if r.size == 0:
             continue
         q = np.column_stack([u_px[r], r.astype(float)])
         o, d, ok = model.camera.pixel_to_water_ray(q)
         p_cam, t, ok2 = model.fan.intersect(o, d)
-        good = ok & ok2
+        o2, d2, ok3 = model.camera.pixel_to_water_ray(q + [du, 0.0])
+        p_cam2, _, ok4 = model.fan.intersect(o2, d2)
+        good = ok & ok2 & ok3 & ok4
         T_body_cam = kin.T_body_head_at_step(int(step), int(direction)) @ model.T_head_cam
         pts.append(apply_points(T_body_cam, p_cam[good]))
         frames.append(np.full(int(good.sum()), k))
         rows.append(r[good])
         us.append(u_px[r][good])
         ranges.append(t[good])
+        sigmas.append(np.linalg.norm(p_cam2[good] - p_cam[good], axis=1) / du * sig_u[r][good])
     if not pts:
         z = np.zeros(0)
-        return Cloud(np.zeros((0, 3)), z.astype(int), z, z, z)
+        return Cloud(np.zeros((0, 3)), z.astype(int), z, z, z, z)
     return Cloud(np.concatenate(pts), np.concatenate(frames), np.concatenate(rows).astype(float),
-                 np.concatenate(us), np.concatenate(ranges))
+                 np.concatenate(us), np.concatenate(ranges), np.concatenate(sigmas))
