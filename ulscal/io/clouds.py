@@ -1,0 +1,179 @@
+"""Point-cloud files: binary PLY with attributes, E57 with the scan pose, LAS — writers and readers.
+
+A cloud is exchanged as a dict of arrays: ``xyz`` (N, 3) float64 in metres (body frame) and
+any per-point attributes of length N (``intensity``, ``sigma_m``, ``range_m``, ``frame``,
+``row_px`` …).
+
+- **PLY** (binary little endian) through Open3D's tensor API, which keeps every attribute
+  (the legacy API drops them); positions are stored as float64.
+- **E57** through pye57: cartesian x/y/z (float64) and intensity, with the scan's pose
+  (rotation quaternion w, x, y, z and translation) in the scan header; other attributes are not
+  part of the E57 standard and are not written.
+- **LAS 1.4** (point format 6) through laspy: x/y/z as scaled integers (scale 1e-5 m = 0.01 mm)
+  and intensity (uint16); other attributes go to extra bytes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_cloud", "read_cloud", "CloudFormatError"]
+
+from ulscal.errors import UlscalError
+
+
+class CloudFormatError(UlscalError, ValueError):
+    """Unknown cloud format, or a file that is not a readable cloud."""
+
+
+def _check(cloud: dict) -> int:
+    xyz = np.asarray(cloud.get("xyz"))
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise CloudFormatError(f"cloud['xyz'] must be (N, 3); got {xyz.shape}")
+    n = xyz.shape[0]
+    for k, v in cloud.items():
+        if np.asarray(v).shape[:1] != (n,):
+            raise CloudFormatError(f"attribute {k!r} has {np.asarray(v).shape[0]} values for {n} points")
+    return n
+
+
+def write_cloud(path, cloud: dict, *, T_world_body=None) -> Path:
+    """Write a cloud; the format follows the suffix (.ply, .e57, .las).
+
+    ``T_world_body`` (4×4) is the scan's pose, stored in the E57 scan header (and ignored by the
+    other formats, whose points stay in the body frame)."""
+    path = Path(path)
+    _check(cloud)
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        _write_ply(path, cloud)
+    elif suffix == ".e57":
+        _write_e57(path, cloud, T_world_body)
+    elif suffix == ".las":
+        _write_las(path, cloud)
+    else:
+        raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
+    return path
+
+
+def read_cloud(path) -> dict:
+    """Read a cloud written by `write_cloud` (or any PLY/E57/LAS with x, y, z)."""
+    path = Path(path)
+    if not path.exists():
+        raise CloudFormatError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".ply":
+            return _read_ply(path)
+        if suffix == ".e57":
+            return _read_e57(path)
+        if suffix == ".las":
+            return _read_las(path)
+    except CloudFormatError:
+        raise
+    except Exception as e:   # the libraries raise many types for a corrupt file
+        raise CloudFormatError(f"{path}: not a readable {suffix[1:].upper()} cloud: {e}") from None
+    raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
+
+
+# ----------------------------------------------------------------------------- PLY
+def _write_ply(path, cloud):
+    import open3d as o3d
+
+    pc = o3d.t.geometry.PointCloud(o3d.core.Device("CPU:0"))
+    pc.point.positions = o3d.core.Tensor(np.asarray(cloud["xyz"], dtype=np.float64))
+    for k, v in cloud.items():
+        if k == "xyz":
+            continue
+        a = np.asarray(v)
+        a = a.astype(np.float64 if a.dtype.kind == "f" else np.int32).reshape(-1, 1)
+        pc.point[k] = o3d.core.Tensor(a)
+    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
+        raise CloudFormatError(f"{path}: Open3D could not write the PLY file")
+
+
+def _read_ply(path):
+    import open3d as o3d
+
+    pc = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pc.point:
+        raise CloudFormatError(f"{path}: no points in the PLY file")
+    out = {"xyz": pc.point.positions.numpy().astype(np.float64)}
+    for k in pc.point:
+        if k != "positions":
+            out[k] = pc.point[k].numpy().reshape(-1)
+    return out
+
+
+# ----------------------------------------------------------------------------- E57
+def _write_e57(path, cloud, T_world_body):
+    import pye57
+
+    from ulscal.geometry.transforms import quat_from_R
+
+    xyz = np.asarray(cloud["xyz"], dtype=np.float64)
+    data = {"cartesianX": xyz[:, 0].copy(), "cartesianY": xyz[:, 1].copy(), "cartesianZ": xyz[:, 2].copy()}
+    if "intensity" in cloud:
+        data["intensity"] = np.asarray(cloud["intensity"], dtype=np.float64)
+    T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=np.float64)
+    q = quat_from_R(T[:3, :3])                       # (x, y, z, w)
+    e = pye57.E57(str(path), mode="w")
+    try:
+        e.write_scan_raw(data, name="ulscal scan", rotation=np.array([q[3], q[0], q[1], q[2]]), translation=T[:3, 3])
+    finally:
+        e.close()
+
+
+def _read_e57(path):
+    import pye57
+
+    e = pye57.E57(str(path))
+    try:
+        raw = e.read_scan_raw(0)
+        header = e.get_header(0)
+        out = {"xyz": np.column_stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]]).astype(np.float64)}
+        if "intensity" in raw:
+            out["intensity"] = np.asarray(raw["intensity"], dtype=np.float64)
+        from ulscal.geometry.transforms import transform_from_quat
+
+        w, x, y, z = header.rotation
+        out["_T_world_body"] = transform_from_quat([x, y, z, w], header.translation)
+        return out
+    finally:
+        e.close()
+
+
+# ----------------------------------------------------------------------------- LAS
+_LAS_SCALE = 1e-5
+
+
+def _write_las(path, cloud):
+    import laspy
+
+    xyz = np.asarray(cloud["xyz"], dtype=np.float64)
+    hdr = laspy.LasHeader(point_format=6, version="1.4")
+    hdr.scales = np.array([_LAS_SCALE] * 3)
+    hdr.offsets = np.floor(xyz.min(axis=0)) if xyz.size else np.zeros(3)
+    extras = [k for k in cloud if k not in ("xyz", "intensity")]
+    for k in extras:
+        hdr.add_extra_dim(laspy.ExtraBytesParams(name=k, type=np.float64))
+    las = laspy.LasData(hdr)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if "intensity" in cloud:
+        las.intensity = np.clip(np.rint(np.asarray(cloud["intensity"], dtype=np.float64)), 0, 65535).astype(np.uint16)
+    for k in extras:
+        las[k] = np.asarray(cloud[k], dtype=np.float64)
+    las.write(str(path))
+
+
+def _read_las(path):
+    import laspy
+
+    las = laspy.read(str(path))
+    out = {"xyz": np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64),
+           "intensity": np.asarray(las.intensity).astype(np.float64)}
+    for dim in las.point_format.extra_dimension_names:
+        out[dim] = np.asarray(las[dim])
+    return out
