@@ -81,3 +81,31 @@ def test_missing_station_file_and_bad_boards(station, tmp_path):
     assert "board_00.png" in rejected and "board_01.png" in rejected
     assert not (tmp_path / "nothing.json").exists()
     assert not any(p.suffix == ".tmp" for p in tmp_path.iterdir())
+
+
+def test_convert_a_simulated_scan_with_the_station_calibration(station, tmp_path):
+    import json as _json
+
+    from ulscal.io.clouds import read_cloud
+
+    cal = tmp_path / "cal.json"
+    run_station(station, cal, device="uls100", progress=False)
+    scan = tmp_path / "scan"
+    assert main(["sim", "scan", "--scene", "wall:1.0:15", "--sector-deg", "-3", "3", "--step-deg", "1.5",
+                 "--laser-off-every", "100", "--out", str(scan)]) == 0
+    out = tmp_path / "cloud.las"
+    assert main(["convert", str(scan), "--cal", str(cal), "--out", str(out), "--no-progress"]) == 0
+    c = read_cloud(out)
+    yaw = np.radians(15.0)
+    n = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    dist = c["xyz"] @ n - np.cos(yaw)
+    assert c["xyz"].shape[0] > 2000
+    assert abs(np.median(dist)) < 1e-3                  # metric: the wall is where it is
+    assert np.sqrt(np.mean(dist**2)) < 4e-3             # per-point noise at 1 m (uls100)
+    # a calibration of another scanner is refused, nothing written
+    man = _json.loads((scan / "manifest.json").read_text())
+    man["serial_number"] = "OTHER-0001"
+    (scan / "manifest.json").write_text(_json.dumps(man))
+    out2 = tmp_path / "other.ply"
+    assert main(["convert", str(scan), "--cal", str(cal), "--out", str(out2), "--no-progress"]) == 2
+    assert not out2.exists()

@@ -13,7 +13,7 @@ from ulscal import __version__
 
 EPILOG = """\
 conventions (frames, units, names): docs/conventions.md
-commands that are not here yet (scan, convert, report, msis) arrive with their issues;
+commands that are not here yet (scan, report, msis) arrive with their issues;
 `ulscal demo` always runs the longest chain that exists and says what it covers."""
 
 
@@ -97,11 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(title="commands", metavar="COMMAND")
     _add_demo(sub)
     from ulscal.cli.calibrate_cmd import add_calibrate_parser
+    from ulscal.cli.convert_cmd import add_convert_parser
     from ulscal.cli.sim_cmd import add_sim_parser
 
     from ulscal.cli.station_cmd import add_station_parser
 
     add_station_parser(add_calibrate_parser(sub))
+    add_convert_parser(sub)
     add_sim_parser(sub)
     _add_water(sub)
     return parser
