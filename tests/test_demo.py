@@ -15,4 +15,6 @@ def test_demo_runs_and_writes_its_artefacts(tmp_path):
         assert (out / f).exists(), f
     assert summary["calibration"]["verdict"] == "PASS"
     assert abs(summary["calibration"]["errors_vs_truth"]["fx_rel"]) < 1e-3
+    assert (out / "cloud.ply").exists() and summary["cloud"]["points"] > 1000
+    assert summary["cloud"]["error_median_mm"] < 3.0
     assert summary["not_yet_built"], "the demo must say what is not built yet"

@@ -12,10 +12,13 @@ Stages that exist today:
    ground truth of every stripe row (``virtual_scanner/``, ``scan_ground_truth.png``);
 3. the factory calibration station on the virtual scanner: board views, rig images and a head
    scan rendered, then calibrated blind (intrinsics, T_head_cam, laser plane, head axis and
-   backlash), checked against the truth, verdict, ``calibration/cal.json`` and its report.
+   backlash), checked against the truth, verdict, ``calibration/cal.json`` and its report;
+4. the test-jig scan of stage 2 converted with that calibration into a metric cloud
+   (``cloud.ply``: stripe detection, port, refracted fan, head kinematics) and compared point by
+   point with the simulator's truth.
 
-Stripe-to-cloud reconstruction, capture over the wire protocol and the jig report are later
-stages; the demo lists them as not yet built rather than pretending.
+Capture over the wire protocol and the jig report are later stages; the demo lists them as not
+yet built rather than pretending.
 """
 
 from __future__ import annotations
@@ -28,8 +31,7 @@ import numpy as np
 
 from ulscal import __version__
 
-NOT_YET = ["stripe extraction and triangulation to clouds",
-           "wire protocol, firmware emulator and capture", "jig registration and measurement report"]
+NOT_YET = ["wire protocol, firmware emulator and capture", "jig registration and measurement report"]
 
 
 def reference_camera(device: str, n_water: float):
@@ -65,7 +67,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     hfov, vfov = cam.fov_deg()
     print(f"ulscal {__version__} demo — device {device} ({cam.width_px}×{cam.height_px}, "
           f"{hfov:.0f}°×{vfov:.0f}° in air), water {temperature_c} °C, {salinity_psu} PSU, n = {n_w:.5f}")
-    print("stage 1/3: refraction-aware camera model")
+    print("stage 1/4: refraction-aware camera model")
 
     u, v = np.meshgrid(np.arange(0, cam.width_px, 4.0), np.arange(0, cam.height_px, 4.0))
     q = np.stack([u, v], axis=-1)
@@ -111,6 +113,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     print(f"  wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
     summary["virtual_scanner"] = _virtual_scanner_stage(out, device, water)
     summary["calibration"] = _calibration_stage(out, device)
+    summary["cloud"] = _cloud_stage(out)
     (out / "demo.json").write_text(json.dumps(summary, indent=2))
     print(f"summary: {out / 'demo.json'}")
     print("not built yet: " + "; ".join(NOT_YET))
@@ -129,7 +132,7 @@ def _virtual_scanner_stage(out: Path, device: str, water) -> dict:
     from ulscal.sim.rig import render_rig_pair
     from ulscal.sim.stripe import VirtualScanner
 
-    print("stage 2/3: virtual scanner (physically based frames with exact ground truth)")
+    print("stage 2/4: virtual scanner (physically based frames with exact ground truth)")
     vs_dir = out / "virtual_scanner"
     (vs_dir / "rig").mkdir(parents=True, exist_ok=True)
     dev = load_device(device)
@@ -169,7 +172,7 @@ def _calibration_stage(out: Path, device: str) -> dict:
     from ulscal.geometry.transforms import rotation_angle
     from ulscal.scanner.device import load_device
 
-    print("stage 3/3: factory calibration station on the virtual scanner")
+    print("stage 3/4: factory calibration station on the virtual scanner")
     cdir = out / "calibration"
     images = simulate_station(device, cdir / "station_images", seed=0)
     res = run_station(images, cdir / "cal.json", device=device, report_dir=cdir / "report", progress=False)
@@ -198,6 +201,28 @@ def _calibration_stage(out: Path, device: str) -> dict:
           f"laser normal {errors['laser_normal_deg']:.4f}°, offset {errors['laser_offset_mm']:+.3f} mm, "
           f"head axis {errors['head_axis_deg']:.3f}°, backlash {errors['backlash_arcmin']:+.2f}′")
     return {"verdict": verdict, "checks": res.checks, "errors_vs_truth": errors, "file": str(cdir / "cal.json")}
+
+
+def _cloud_stage(out: Path) -> dict:
+    """Stage 4: the scan converted with the station's calibration, against the truth."""
+    from ulscal.cli.convert_cmd import convert_scan
+    from ulscal.io.clouds import read_cloud
+
+    print("stage 4/4: scan → metric cloud with the calibration, against the truth")
+    scan = out / "virtual_scanner" / "scan"
+    n = convert_scan(scan, out / "calibration" / "cal.json", out / "cloud.ply", progress=False)
+    c = read_cloud(out / "cloud.ply")
+    with np.load(scan / "ground_truth.npz") as z:
+        truth = {(int(f), int(r)): p for f, r, p in zip(z["frame"], z["row"], z["p_body"])}
+    keys = list(zip(c["frame"].astype(int).tolist(), c["row_px"].astype(int).tolist()))
+    have = np.array([k in truth for k in keys])
+    err = np.linalg.norm(c["xyz"][have] - np.array([truth[k] for k, h in zip(keys, have) if h]), axis=1)
+    within = float(np.mean(err <= c["sigma_m"][have]))
+    res = {"points": n, "matched": int(have.sum()), "error_median_mm": float(np.median(err) * 1e3),
+           "error_p95_mm": float(np.percentile(err, 95) * 1e3), "fraction_within_1sigma": within}
+    print(f"  {n} points -> {out / 'cloud.ply'}; against the truth: median {res['error_median_mm']:.2f} mm, "
+          f"95 % {res['error_p95_mm']:.2f} mm, {100 * within:.0f} % within their reported 1-σ")
+    return res
 
 
 def _plot_cloud(path: Path, P, R, device: str) -> None:
