@@ -50,3 +50,17 @@ def test_rays_that_miss_the_fan_are_invalid_not_nan():
     d = np.array([[-0.5, 0.0, 1.0]]) / np.hypot(0.5, 1.0)
     p, t, ok = fan.intersect(np.zeros((1, 3)), d)
     assert not ok[0] and np.all(np.isfinite(p))
+
+
+def test_fast_path_equals_the_exhaustive_search():
+    dev = load_device("uls100")
+    vs = VirtualScanner(dev, Scene.wall(2.0, yaw_deg=30.0, size_m=10.0))
+    f = vs.render(0, 1, noise=False)
+    rc = dev.refractive_camera(vs.n_water)
+    o, d, _ = rc.pixel_to_water_ray(np.column_stack([f.gt.u_px, f.gt.rows.astype(float)]))
+    fan = LaserFan(dev.T_cam_laser, dev.laser_window(vs.n_water))
+    p1, t1, v1 = fan.intersect(o, d)
+    p2, t2, v2 = fan.intersect_exhaustive(o, d)
+    assert v1.all() and v2.all()
+    assert np.max(np.linalg.norm(p1 - p2, axis=1)) < 1e-11
+    assert np.max(np.linalg.norm(p1 - f.gt.p_cam, axis=1)) < 1e-11

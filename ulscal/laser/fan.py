@@ -63,7 +63,68 @@ class LaserFan:
         v, ok = self.window.forward_project(X)
         return v[:, 1], ok
 
+    def effective_plane(self):
+        """``(n, d)``: the plane (camera frame) that best fits the refracted fan over 0.2–4 m."""
+        phi = np.linspace(-0.7, 0.7, 41)
+        a, e, ok = self.rays(phi)
+        pts = np.concatenate([a[ok] + s * e[ok] for s in (0.2, 1.0, 4.0)])
+        c = pts.mean(axis=0)
+        n = np.linalg.svd(pts - c)[2][2]
+        return n, float(n @ c)
+
     def intersect(self, o_cam, d_cam, *, t_range_m=(0.02, 12.0), n_grid: int = 48, tol_m: float = 1e-13):
+        """Intersect camera rays with the refracted fan (see `intersect_exhaustive` for the
+        parameters and returns).
+
+        Fast path: start on the fan's best-fit plane and run a secant iteration on ``g(t)``
+        (≈ 5 forward projections per ray); rays where it does not converge inside
+        ``t_range_m`` go through the bracketing search of `intersect_exhaustive`."""
+        o = as_vectors(o_cam, 3, "o_cam").reshape(-1, 3)
+        d = as_vectors(d_cam, 3, "d_cam").reshape(-1, 3)
+        if self.window is None:
+            return self.intersect_exhaustive(o, d, t_range_m=t_range_m, n_grid=n_grid, tol_m=tol_m)
+        n_eff, d_eff = self._plane()
+        den = d @ n_eff
+        t0 = np.where(np.abs(den) > 1e-9, (d_eff - o @ n_eff) / np.where(np.abs(den) > 1e-9, den, 1.0), -1.0)
+        T_lc = invert(self.T_cam_laser)
+        ol = apply_points(T_lc, o)
+        dl = apply_directions(T_lc, d)
+        ok = (t0 > t_range_m[0]) & (t0 < t_range_m[1])
+        t_a = np.where(ok, t0, 1.0)
+        t_b = t_a * (1.0 + 1e-4)
+        g_a, ok_a = self._g(ol, dl, t_a)
+        g_b, ok_b = self._g(ol, dl, t_b)
+        ok &= ok_a & ok_b
+        conv = np.zeros(o.shape[0], dtype=bool)
+        for _ in range(12):
+            den_g = g_b - g_a
+            step = np.where(np.abs(den_g) > 0, g_b * (t_b - t_a) / np.where(np.abs(den_g) > 0, den_g, 1.0), 0.0)
+            t_a, g_a = t_b, g_b
+            t_b = t_b - step
+            inside = (t_b > t_range_m[0]) & (t_b < t_range_m[1])
+            ok &= inside & np.isfinite(t_b)
+            t_b = np.where(ok, t_b, 1.0)
+            g_b, okg = self._g(ol, dl, t_b)
+            ok &= okg
+            conv = ok & (np.abs(step) < tol_m * 10)
+            if np.all(conv | ~ok):
+                break
+        p = o + t_b[:, None] * d
+        valid = conv.copy()
+        rest = np.flatnonzero(~conv)
+        if rest.size:
+            p_r, t_r, v_r = self.intersect_exhaustive(o[rest], d[rest], t_range_m=t_range_m, n_grid=n_grid, tol_m=tol_m)
+            p[rest], t_b[rest], valid[rest] = p_r, t_r, v_r
+        return np.where(valid[:, None], p, 0.0), np.where(valid, t_b, 0.0), valid
+
+    def _plane(self):
+        cache = self.__dict__.get("_plane_cache")
+        if cache is None:
+            cache = self.effective_plane()
+            object.__setattr__(self, "_plane_cache", cache)
+        return cache
+
+    def intersect_exhaustive(self, o_cam, d_cam, *, t_range_m=(0.02, 12.0), n_grid: int = 48, tol_m: float = 1e-13):
         """Intersect camera rays (camera frame, e.g. rays in water from `RefractiveCamera`).
 
         Parameters
