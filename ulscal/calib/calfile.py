@@ -58,9 +58,7 @@ import copy
 import hashlib
 import json
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,7 +66,7 @@ import numpy as np
 
 from ulscal.calib.errors import CalibrationFileError, SerialNumberMismatch
 from ulscal.camera.pinhole import CameraModel
-from ulscal.io.files import atomic_write_bytes, to_plain
+from ulscal.io.files import atomic_write_bytes, atomic_write_text, to_plain
 
 __all__ = [
     "SCHEMA",
@@ -649,28 +647,19 @@ def export_opencv_yaml(path, cal) -> Path:
     path = Path(path)
     cam = cal.camera
     K, dist = cam.to_opencv()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".yaml", dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
-    try:
-        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
-        if not fs.isOpened():
-            raise CalibrationFileError(f"{path}: OpenCV cannot open the file for writing")
-        fs.write("calibration_time", cal.doc["provenance"]["created_utc"])
-        fs.write("serial_number", cal.serial_number)
-        fs.write("calibration_checksum", cal.checksum or "")
-        fs.write("image_width", int(cam.width_px))
-        fs.write("image_height", int(cam.height_px))
-        fs.write("camera_matrix", np.asarray(K, dtype=np.float64))
-        fs.write("distortion_coefficients", np.asarray(dist, dtype=np.float64).reshape(1, -1))
-        fs.write("avg_reprojection_error", float(cal.doc["intrinsics"]["rms_px"]))
-        fs.release()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    # Written to memory by OpenCV, then to disk atomically like every artefact.
+    fs = cv2.FileStorage(".yaml", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | cv2.FILE_STORAGE_FORMAT_YAML)
+    if not fs.isOpened():
+        raise CalibrationFileError(f"{path}: OpenCV cannot open a FileStorage for writing")
+    fs.write("calibration_time", cal.doc["provenance"]["created_utc"])
+    fs.write("serial_number", cal.serial_number)
+    fs.write("calibration_checksum", cal.checksum or "")
+    fs.write("image_width", int(cam.width_px))
+    fs.write("image_height", int(cam.height_px))
+    fs.write("camera_matrix", np.asarray(K, dtype=np.float64))
+    fs.write("distortion_coefficients", np.asarray(dist, dtype=np.float64).reshape(1, -1))
+    fs.write("avg_reprojection_error", float(cal.doc["intrinsics"]["rms_px"]))
+    atomic_write_text(path, fs.releaseAndGetString())
     return path
 
 
