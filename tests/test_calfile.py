@@ -175,7 +175,9 @@ def test_atomic_write_keeps_the_old_file_on_failure(cal, tmp_path, monkeypatch):
     def boom(src, dst):
         raise OSError("disk full (simulated)")
 
-    monkeypatch.setattr(calfile.os, "replace", boom)
+    import ulscal.io.files as files
+
+    monkeypatch.setattr(files.os, "replace", boom)     # the shared atomic writer
     doc = cal.to_dict()
     doc["device"]["name"] = "changed"
     with pytest.raises(OSError, match="disk full"):
