@@ -26,10 +26,6 @@ from ulscal.sim.scene import Scene
 from ulscal.sim.stripe import VirtualScanner
 
 
-def best_time_w(fn, repeats):
-    return best_time(fn, repeats, warmup=True)
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=3)
@@ -39,8 +35,8 @@ def main(argv=None) -> dict:
         dev = load_device(name)
         vs = VirtualScanner(dev, Scene.wall(1.0, yaw_deg=10.0))
         rng = np.random.default_rng(0)
-        t_gt = best_time_w(lambda: vs.render(0, 1, rng=rng), args.repeats)
-        t_nogt = best_time_w(lambda: vs.render(0, 1, rng=rng, ground_truth=False), args.repeats)
+        t_gt = best_time(lambda: vs.render(0, 1, rng=rng), args.repeats, warmup=True)
+        t_nogt = best_time(lambda: vs.render(0, 1, rng=rng, ground_truth=False), args.repeats, warmup=True)
         out[f"stripe_{name}"] = {
             "image_px": [dev.camera.width_px, dev.camera.height_px],
             "frames_per_s_with_ground_truth": 1.0 / t_gt, "seconds_per_frame_with_ground_truth": t_gt,
@@ -51,7 +47,7 @@ def main(argv=None) -> dict:
             from ulscal.sim.targets_render import render_rig_image
 
             rig = load_jig(f"calibration_rig_{name}")
-            t_rig = best_time_w(lambda: render_rig_image(dev, rig, rng=np.random.default_rng(0)), args.repeats)
+            t_rig = best_time(lambda: render_rig_image(dev, rig, rng=np.random.default_rng(0)), args.repeats, warmup=True)
             out[f"rig_{name}"] = {"images_per_s": 1.0 / t_rig, "seconds_per_image": t_rig}
         except (ImportError, FileNotFoundError, KeyError, ValueError) as e:
             out[f"rig_{name}"] = {"skipped": str(e)}

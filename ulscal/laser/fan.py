@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ulscal.geometry._checks import as_vectors
+from ulscal.geometry.roots import illinois_point, illinois_update
 from ulscal.geometry.transforms import apply_directions, apply_points, invert
 from ulscal.optics.flatport import FlatPort
 
@@ -162,17 +163,11 @@ class LaserFan:
         side = np.zeros(n)
         t = a.copy()
         for _ in range(100):
-            den = fb - fa
-            t = np.where(np.abs(den) > 0, (a * fb - b * fa) / np.where(np.abs(den) > 0, den, 1.0), 0.5 * (a + b))
+            t = illinois_point(a, b, fa, fb)
             ft, okt = self._g(ol, dl, t)
             if np.all((np.abs(b - a) < tol_m) | ~valid | (ft == 0)):
                 break
-            same_a = np.sign(ft) == np.sign(fa)
-            fb = np.where(same_a & (side == -1), 0.5 * fb, fb)
-            fa = np.where(~same_a & (side == 1), 0.5 * fa, fa)
-            a, fa = np.where(same_a, t, a), np.where(same_a, ft, fa)
-            b, fb = np.where(same_a, b, t), np.where(same_a, fb, ft)
-            side = np.where(same_a, -1, 1)
+            a, b, fa, fb, side = illinois_update(a, b, fa, fb, t, ft, side)
             valid &= okt
         p = o + t[:, None] * d
         return np.where(valid[:, None], p, 0.0), np.where(valid, t, 0.0), valid

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ulscal.geometry.roots import illinois_point, illinois_update
 from ulscal.geometry.transforms import apply_directions, apply_points, invert
 from ulscal.optics.water import Water
 from ulscal.scanner.kinematics import HeadKinematics
@@ -476,8 +477,7 @@ class VirtualScanner:
         # a step that lands on an invisible point (an edge) bisects instead.
         side = np.zeros(ci.size)
         for _ in range(80):
-            denom = fb - fa
-            x = np.where(np.abs(denom) > 0, (a * fb - b * fa) / np.where(np.abs(denom) > 0, denom, 1.0), 0.5 * (a + b))
+            x = illinois_point(a, b, fa, fb)
             ss = self._centre_samples(angle_deg, x)
             fx = ss["q"][:, 1] - rows
             inval = ~ss["vis"]
@@ -487,13 +487,7 @@ class VirtualScanner:
                 fx = ss["q"][:, 1] - rows
             if np.all(np.abs(np.where(ss["vis"], fx, 0.0)) < 1e-9):
                 break
-            same_a = np.sign(fx) == np.sign(fa)
-            # replace a: if a was also replaced last time, halve f(b) (Illinois)
-            fb = np.where(same_a & (side == -1), 0.5 * fb, fb)
-            fa = np.where(~same_a & (side == 1), 0.5 * fa, fa)
-            a, fa = np.where(same_a, x, a), np.where(same_a, fx, fa)
-            b, fb = np.where(same_a, b, x), np.where(same_a, fb, fx)
-            side = np.where(same_a, -1, 1)
+            a, b, fa, fb, side = illinois_update(a, b, fa, fb, x, fx, side)
         ok = ss["vis"] & (np.abs(ss["q"][:, 1] - rows) < 1e-6)
         if not np.any(ok):
             return StripeGroundTruth.empty()
