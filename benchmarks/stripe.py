@@ -2,7 +2,10 @@
 
 - detectors (`ulscal.laser.peaks.detect_stripe`, with laser-off subtraction) in frames/s at
   752×582 (uls100) and 1280×1024 (wide), beside a plain copy of the frame (the floor) and a
-  naive per-row Python centre-of-mass loop;
+  naive per-row Python centre-of-mass loop: every method with one candidate per row
+  (``max_peaks=1``, the default), the default method without a background (black level only),
+  and the multi-peak path (``max_peaks`` 2 and 3) with its cost relative to ``max_peaks=1``;
+  ``estimate_noise_dn`` for the per-frame noise figure;
 - triangulation (`RefractiveCamera.pixel_to_water_ray` + `LaserFan.intersect` through the
   refracted fan) in points/s, beside a pinhole + dry-plane triangulation floor.
 
@@ -23,7 +26,7 @@ import json  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ulscal.laser.fan import LaserFan  # noqa: E402
-from ulscal.laser.peaks import detect_stripe  # noqa: E402
+from ulscal.laser.peaks import METHODS, detect_stripe, estimate_noise_dn  # noqa: E402
 from ulscal.scanner.device import load_device  # noqa: E402
 from ulscal.sim.scene import Scene  # noqa: E402
 from ulscal.sim.stripe import VirtualScanner  # noqa: E402
@@ -51,12 +54,27 @@ def main(argv=None) -> dict:
         f = vs.render(0, 1, rng=np.random.default_rng(0))
         off = vs.render(0, 1, laser=False, rng=np.random.default_rng(1))
         img, bg = f.image, off.image
-        t_copy = best_time(lambda: img.copy(), args.repeats * 20)
+        t_copy = best_time(lambda: img.copy(), args.repeats * 20, warmup=True)
         res = {"image_px": [int(img.shape[1]), int(img.shape[0])], "copy_frames_per_s": 1.0 / t_copy}
-        for m in ("cog", "gaussian", "parabolic"):
-            t = best_time(lambda: detect_stripe(img, bg, method=m, threshold_dn=8), args.repeats)
+        t_one = {}
+        for m in METHODS:
+            t = best_time(lambda: detect_stripe(img, bg, method=m, threshold_dn=8), args.repeats, warmup=True)
+            t_one[m] = t
             res[f"{m}_frames_per_s"] = 1.0 / t
             res[f"{m}_cost_vs_copy"] = t / t_copy
+        t = best_time(lambda: detect_stripe(img, None, black_level_dn=dev.sensor.black_level_dn, threshold_dn=8),
+                      args.repeats, warmup=True)
+        res["gaussian_no_background_frames_per_s"] = 1.0 / t
+        res["gaussian_no_background_cost_vs_copy"] = t / t_copy
+        for m in ("gaussian", "cog"):
+            for K in (2, 3):
+                t = best_time(lambda: detect_stripe(img, bg, method=m, threshold_dn=8, max_peaks=K), args.repeats,
+                              warmup=True)
+                res[f"{m}_max_peaks{K}_frames_per_s"] = 1.0 / t
+                res[f"{m}_max_peaks{K}_cost_vs_max_peaks1"] = t / t_one[m]
+                res[f"{m}_max_peaks{K}_cost_vs_copy"] = t / t_copy
+        t = best_time(lambda: estimate_noise_dn(img, bg), args.repeats, warmup=True)
+        res["estimate_noise_dn_ms"] = 1e3 * t
         t_naive = best_time(lambda: naive_cog(img, bg), max(1, args.repeats // 2))
         res["naive_python_cog_frames_per_s"] = 1.0 / t_naive
         out[f"detect_{name}"] = res
