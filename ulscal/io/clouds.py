@@ -11,6 +11,10 @@ any per-point attributes of length N (``intensity``, ``sigma_m``, ``range_m``, `
   part of the E57 standard and are not written.
 - **LAS 1.4** (point format 6) through laspy: x/y/z as scaled integers (scale 1e-5 m = 0.01 mm)
   and intensity (uint16); other attributes go to extra bytes.
+
+`write_cloud_chunks` writes a cloud held as a list of chunks without joining them: PLY is
+streamed by numpy in the layout Open3D writes (a few times faster than Open3D's writer for
+clouds of millions of points), E57 and LAS join the chunks and use `write_cloud`.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_cloud", "read_cloud", "CloudFormatError"]
+__all__ = ["write_cloud", "write_cloud_chunks", "read_cloud", "CloudFormatError"]
 
 from ulscal.errors import UlscalError
 
@@ -55,6 +59,80 @@ def write_cloud(path, cloud: dict, *, T_world_body=None) -> Path:
         _write_las(path, cloud)
     else:
         raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
+    return path
+
+
+def write_cloud_chunks(path, chunks, *, T_world_body=None) -> Path:
+    """Write a cloud given as a sequence of chunks, each a dict like `write_cloud`'s with the
+    same keys (in the same order) and kinds of values.
+
+    PLY is streamed chunk by chunk — binary little endian, ``x y z`` and float attributes as
+    ``double``, integer and boolean attributes as ``int`` (int32; values outside its range are
+    refused), the layout Open3D writes and reads — into a temporary file in the same folder that
+    is renamed onto ``path`` at the end (the file is complete or absent; not fsynced). Memory:
+    the chunks plus one chunk's record array. E57 and LAS join the chunks and call `write_cloud`
+    (``T_world_body`` as there).
+    """
+    import os
+    import tempfile
+
+    path = Path(path)
+    chunks = list(chunks)
+    if not chunks:
+        raise CloudFormatError(f"{path}: no chunks to write")
+    keys = list(chunks[0])
+    if "xyz" not in keys:
+        raise CloudFormatError(f"{path}: a cloud chunk needs 'xyz'; got keys {keys}")
+    for k, c in enumerate(chunks):
+        if list(c) != keys:
+            raise CloudFormatError(f"{path}: chunk {k} has keys {list(c)}, chunk 0 has {keys}")
+        _check(c)
+    suffix = path.suffix.lower()
+    if suffix in (".e57", ".las"):
+        return write_cloud(path, {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in keys},
+                           T_world_body=T_world_body)
+    if suffix != ".ply":
+        raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
+    attrs = [k for k in keys if k != "xyz"]
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    for k in attrs:
+        kinds = {np.asarray(c[k]).dtype.kind for c in chunks}
+        if kinds <= set("f"):
+            fields.append((k, "<f8"))
+        elif kinds <= set("iub"):
+            fields.append((k, "<i4"))
+        else:
+            raise CloudFormatError(f"{path}: attribute {k!r} must be all float or all integer; got kinds {kinds}")
+        if not k.isidentifier():
+            raise CloudFormatError(f"{path}: attribute name {k!r} is not a valid PLY property name")
+    n = sum(np.asarray(c["xyz"]).shape[0] for c in chunks)
+    names = {"<f8": "double", "<i4": "int"}
+    header = ("ply\nformat binary_little_endian 1.0\ncomment Created by ulscal\n" f"element vertex {n}\n"
+              + "".join(f"property {names[t]} {name}\n" for name, t in fields) + "end_header\n")
+    dt = np.dtype(fields)
+    lim = np.iinfo(np.int32)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(header.encode("ascii"))
+            for c in chunks:
+                xyz = np.asarray(c["xyz"], dtype=np.float64)
+                rec = np.empty(xyz.shape[0], dtype=dt)
+                rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+                for k in attrs:
+                    a = np.asarray(c[k])
+                    if dt[k] == np.dtype("<i4") and a.size and (a.min() < lim.min or a.max() > lim.max):
+                        raise CloudFormatError(f"{path}: integer attribute {k!r} exceeds the int32 range of PLY int")
+                    rec[k] = a
+                f.write(rec.data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
     return path
 
 

@@ -1,0 +1,20 @@
+"""Capture: the raw capture file ``.ulsraw`` (`ulscal.capture.rawfile`), its errors, and
+synthetic captures with exact ground truth for tests and benchmarks (`ulscal.capture.synthetic`).
+
+The file format, the durability policy and the resume rules are in the docstring of
+`ulscal.capture.rawfile` and in ``docs/ulsraw.md``.
+"""
+
+from ulscal.capture.errors import (CalibrationChecksumMismatch, CaptureDamageWarning, CaptureLockedError,
+                                   DuplicateProfileError, HeaderMismatchError, RawCaptureError,
+                                   RawCaptureFormatError)
+from ulscal.capture.rawfile import (CaptureHeader, CaptureSummary, DamagedRegion, InvalidProfileError,
+                                    ProfileStream, RawCaptureWriter, ScanPlan, is_capture_file, iter_profiles,
+                                    read_header, summarize)
+
+__all__ = [
+    "CaptureHeader", "ScanPlan", "CaptureSummary", "DamagedRegion", "ProfileStream", "RawCaptureWriter",
+    "read_header", "iter_profiles", "summarize", "is_capture_file",
+    "RawCaptureError", "RawCaptureFormatError", "HeaderMismatchError", "DuplicateProfileError",
+    "CaptureLockedError", "CalibrationChecksumMismatch", "CaptureDamageWarning", "InvalidProfileError",
+]
