@@ -17,7 +17,7 @@ from ulscal.scanner.device import load_device
 @pytest.fixture(scope="module")
 def station(tmp_path_factory):
     d = tmp_path_factory.mktemp("station")
-    return simulate_station("uls100", d / "images", n_boards=10, seed=5, progress=False)
+    return simulate_station("uls100", d / "images", n_boards=14, seed=5, progress=False)
 
 
 def test_station_passes_and_recovers_the_device(station, tmp_path):
@@ -39,7 +39,20 @@ def test_station_passes_and_recovers_the_device(station, tmp_path):
     lp = d["laser_plane"]
     n_true = dev.T_cam_laser[:3, 1] * np.sign(dev.T_cam_laser[0, 1])
     ang = np.arccos(min(1.0, float(np.dot(lp["normal"], n_true))))
-    assert ang < 3 * lp["sigma_normal_rad"]
+    d_err = lp["offset_m"] - float(n_true @ dev.T_cam_laser[:3, 3])
+    # Issue 4, acceptance 3. In the calibrated camera's frame the plane is within 3σ of the truth,
+    # σ including the intrinsics' uncertainty (a principal-point error of 0.07 px alone turns the
+    # camera frame, hence the normal, by 0.01°). Relative to the head — the frame the scanner's
+    # geometry uses, where that turn cancels because T_head_cam comes from the same rig poses —
+    # within 0.01° and 0.05 mm.
+    assert ang < 3 * lp["sigma_normal_rad"] and abs(d_err) < 3 * lp["sigma_offset_m"], (np.degrees(ang), d_err)
+    from ulscal.calib.laser_plane import plane_in_frame
+
+    nh, dh = plane_in_frame(np.asarray(lp["normal"]), lp["offset_m"], T)
+    nt, dt = plane_in_frame(n_true, float(n_true @ dev.T_cam_laser[:3, 3]), dev.T_head_cam)
+    ang_head_deg = np.degrees(np.arccos(min(1.0, float(nh @ nt))))
+    assert ang_head_deg < 0.01 and abs(dh - dt) < 0.05e-3, (ang_head_deg, dh - dt)
+    assert res.figures["laser_plane"]["n_stops"] == len(json.loads((station / "station.json").read_text())["rig_stops"])
     # head axis and backlash
     h = d["head"]
     assert np.degrees(np.arccos(min(1.0, float(np.dot(h["axis_body"], dev.head.axis_body))))) < 0.1

@@ -457,7 +457,7 @@ def _probe_pattern_size(img8: np.ndarray):
     return (int(cc), int(r), c.reshape(r, cc, 2).astype(np.float64))
 
 
-def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str):
+def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str, size_check: bool = True):
     import cv2
 
     cols, rows = target.cols, target.rows
@@ -484,7 +484,7 @@ def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str):
         if ok and c is not None and c.shape[0] == n_target:
             corners, method = c.reshape(-1, 2).astype(np.float64), meth
             break
-        if k == 0:
+        if k == 0 and size_check:
             # Cheap diagnosis before the slow fallbacks: a board with more corners than the
             # target means the pattern size is wrong (the fallbacks cannot find it either).
             probe = _probe_pattern_size(img8)
@@ -514,7 +514,7 @@ def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str):
                              "findChessboardCornersSB): the whole board must be in view, in focus and lit; "
                              "check the pattern size (inner corners, not squares)")
     corners, orientation = _orient_chessboard(img8, corners, cols, rows)
-    side = _board_extends(img8, corners.reshape(rows, cols, 2))
+    side = _board_extends(img8, corners.reshape(rows, cols, 2)) if size_check else None
     if side is not None:
         raise DetectionError(name, "wrong_pattern_size",
                              f"OpenCV found {cols}×{rows} corners, but the squares continue beyond the "
@@ -558,7 +558,8 @@ def _detect_charuco(img8: np.ndarray, target, name: str):
 
 
 # ------------------------------------------------------------------------------- public API
-def detect_corners(image, target, *, name: str = "<image>", path: str | None = None) -> Detection:
+def detect_corners(image, target, *, name: str = "<image>", path: str | None = None,
+                   size_check: bool = True) -> Detection:
     """Find the corners of ``target`` in one image.
 
     Parameters
@@ -568,6 +569,10 @@ def detect_corners(image, target, *, name: str = "<image>", path: str | None = N
     target : ChessboardTarget or CharucoTarget
     name : str
         Name used in error messages and in the result (a file name).
+    size_check : bool
+        Refuse a chessboard whose squares continue beyond the found grid (a user's wrong
+        pattern size). Off for boards whose size is fixed by a model and that have printed
+        neighbours one square beyond their border (the calibration rig's plates).
 
     Returns
     -------
@@ -584,7 +589,7 @@ def detect_corners(image, target, *, name: str = "<image>", path: str | None = N
     _check_blank(img8, name)
     kind = getattr(target, "kind", None)
     if kind == "chessboard":
-        corners, ids, method, orientation = _detect_chessboard(img, img8, target, name)
+        corners, ids, method, orientation = _detect_chessboard(img, img8, target, name, size_check)
     elif kind == "charuco":
         corners, ids = _detect_charuco(img8, target, name)
         method, orientation = "CharucoDetector", "ids"

@@ -8,15 +8,19 @@ on the virtual scanner)::
     boards/*.png        views of a planar board (intrinsics)
     rig/laser_off.png   the back plate clamped in the rig, laser off …
     rig/laser_on.png    … and on (camera pose in the rig → T_head_cam; laser plane)
+    rig/stop_NN_*.png   optional further laser-off/on pairs with the rig slid along the line its
+                        two plates share ("rig_stops" in station.json: slide_m and file names)
     head/*.png          the assembled scanner in its head fixture at several head steps
                         (axis, zero offset, backlash)
 
 and does, in order (DESIGN §6, thesis §3.6):
 
-1. intrinsics from the board views (`ulscal.calib.intrinsics`);
+1. intrinsics from the board views and the rig's home view (`ulscal.calib.intrinsics`; the
+   rig's two perpendicular plates pin the principal point and focal length);
 2. the camera pose in the rig from the rig targets' corners (`estimate_pose`), hence
    ``T_head_cam = T_rig_head⁻¹ · T_rig_cam``;
-3. the laser plane from the laser-on/laser-off pair on the rig's plates (`laser_plane`);
+3. the laser plane from the laser-on/laser-off pairs on the rig's plates, all rig stops in one
+   fit (`laser_plane.calibrate_laser_plane_stops`);
 4. the head geometry from the head scan (`head`);
 5. the verdict against configurable thresholds, the calibration file (only if every step ran:
    a failed step leaves no file) and the report.
@@ -34,9 +38,31 @@ import numpy as np
 from ulscal.calib.errors import CalibrationError
 from ulscal.io.files import to_plain
 
-__all__ = ["Thresholds", "StationResult", "simulate_station", "run_station", "STATION_SCHEMA"]
+__all__ = ["Thresholds", "StationResult", "simulate_station", "run_station", "rig_pose_from_image",
+           "rig_slides_m", "STATION_SCHEMA", "DEFAULT_RIG_STOPS"]
 
 STATION_SCHEMA = "ulscal.station/1"
+
+#: Rig stops of the simulated station: home first, then ±25 mm along the slide axis in 2.5 mm
+#: steps (the laser sheet is ≈ 1 mm thick on the plates, so every stop sees fresh surface grain
+#: and fresh print under the line: independent speckle). The plane's σ falls as 1/√stops.
+DEFAULT_RIG_STOPS = 21
+
+
+def rig_slides_m(n_stops: int = DEFAULT_RIG_STOPS, half_range_m: float = 0.025) -> tuple:
+    """Slide positions of ``n_stops`` rig stops: home (0) first, the others spread evenly over
+    ``±half_range_m`` (21 stops: 2.5 mm apart)."""
+    n = int(n_stops)
+    if n < 1:
+        raise ValueError(f"n_stops must be ≥ 1; got {n_stops}")
+    if n == 1:
+        return (0.0,)
+    x = np.linspace(-half_range_m, half_range_m, n if n % 2 else n + 1)
+    x = [float(round(v, 6)) for v in x if abs(v) > 1e-12][: n - 1]
+    return (0.0, *x)
+
+
+DEFAULT_RIG_SLIDES_M = rig_slides_m()
 
 
 @dataclass
@@ -80,8 +106,12 @@ def _check(checks, name, value, limit, kind="max", unit=""):
 
 # ----------------------------------------------------------------------------- simulation
 def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, n_boards: int = 14,
-                     board_target: str = "chessboard:9x6:30mm", seed: int = 0, progress: bool = True) -> Path:
-    """Render the station's images on the virtual scanner (true device = the profile)."""
+                     board_target: str = "chessboard:9x6:30mm", seed: int = 0, progress: bool = True,
+                     rig_slides=DEFAULT_RIG_SLIDES_M) -> Path:
+    """Render the station's images on the virtual scanner (true device = the profile).
+
+    ``rig_slides_m``: the rig stops (slide positions along the rig's slide axis, m; see
+    `rig_slides_m`); the first is the mounting position (T_head_cam), all feed the laser plane."""
     from tqdm import tqdm
 
     from ulscal.calib.head import load_head_fixture, plan_head_scan
@@ -107,9 +137,13 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
         im = render_target_view(dev, target, T, rng=np.random.default_rng([seed, 1, k]))
         write_png(out / "boards" / f"board_{k:02d}.png", im.image)
     rig = load_jig(rig_name or f"calibration_rig_{dev.name}")
-    off, on = render_rig_pair(dev, rig, seed=seed)
-    write_png(out / "rig" / "laser_off.png", off.image)
-    write_png(out / "rig" / "laser_on.png", on.image)
+    stops = []
+    for j, slide in enumerate(bar(list(rig_slides), desc="station: rig stops", unit="stop")):
+        off, on = render_rig_pair(dev, rig, seed=seed, slide_m=float(slide))
+        stem = "" if j == 0 else f"stop_{j:02d}_"
+        write_png(out / "rig" / f"{stem}laser_off.png", off.image)
+        write_png(out / "rig" / f"{stem}laser_on.png", on.image)
+        stops.append({"slide_m": float(slide), "laser_off": f"{stem}laser_off.png", "laser_on": f"{stem}laser_on.png"})
     fixture = load_head_fixture(f"head_fixture_{dev.name}")
     steps, dirs = plan_head_scan(dev, fixture)
     kin = HeadKinematics.from_head_spec(dev.head)
@@ -122,10 +156,54 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
         write_png(out / "head" / name, im.image)
         frames.append({"file": name, "step": int(s), "direction": int(d)})
     station = {"schema": STATION_SCHEMA, "simulated": True, "device": dev.name, "serial_number": dev.serial_number,
-               "board_target": board_target, "rig": rig.name,
+               "board_target": board_target, "rig": rig.name, "rig_stops": stops,
                "head_scan": {"fixture": fixture.name, "frames": frames}, "seed": seed}
     atomic_write_text(out / "station.json", json.dumps(station, indent=1))
     return out
+
+
+def rig_pose_from_image(image, path, rig_model, camera, T_cam_rig_guess=None, *, margin_px: float = 30.0,
+                        with_corners: bool = False):
+    """``T_cam_rig`` (`PoseEstimate`) from the corners of every rig target in a laser-off image;
+    with ``with_corners`` also the corners used: ``(pose, corners_rig (N, 3), corners_px (N, 2))``.
+
+    With ``T_cam_rig_guess`` (the rig mounting's design pose, or the home stop's pose moved by
+    the slide) each board is looked for only inside its predicted outline (the printed area
+    projected through ``camera``, grown by ``margin_px``); the rest of the image is filled with
+    the board's white level. The rig's plates meet, so another plate's squares can lie one
+    square beyond a board's border, where a detector may take a wrong sub-grid. The boards'
+    sizes are the rig model's, so the "board is larger" check is off here.
+    """
+    import cv2
+
+    from ulscal.calib.detect import detect_corners
+    from ulscal.calib.extrinsics import estimate_pose
+    from ulscal.geometry.transforms import apply_points
+
+    path = Path(path)
+    img = np.asarray(image)
+    X, Q = [], []
+    for tp in rig_model.targets:
+        view = img
+        if T_cam_rig_guess is not None:
+            c = tp.extent_rig()
+            t = np.linspace(0.0, 1.0, 17)[:-1, None]
+            outline = np.vstack([c[k] + t * (c[(k + 1) % 4] - c[k]) for k in range(4)])
+            q, ok = camera.project(apply_points(np.asarray(T_cam_rig_guess, dtype=float), outline))
+            if np.all(ok):
+                mask = np.zeros(img.shape[:2], np.uint8)
+                cv2.fillPoly(mask, [np.round(q).astype(np.int32)], 1)
+                k = int(2 * margin_px + 1)
+                mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))).astype(bool)
+                if mask.any():
+                    white = np.percentile(img[mask], 90)
+                    view = np.where(mask, img, np.asarray(white, dtype=img.dtype))
+        d = detect_corners(view, tp.target, name=f"{path.name} ({tp.name})", path=str(path), size_check=False)
+        X.append(tp.corners_rig()[d.ids])
+        Q.append(d.corners_px)
+    X, Q = np.vstack(X), np.vstack(Q)
+    pose = estimate_pose(X, Q, camera, what=str(path))
+    return (pose, X, Q) if with_corners else pose
 
 
 # ----------------------------------------------------------------------------- the station
@@ -142,10 +220,9 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
 
     from ulscal.calib.calfile import calibration_from_intrinsics, write_calibration
     from ulscal.calib.detect import detect_corners, detect_folder, load_image
-    from ulscal.calib.extrinsics import estimate_pose
     from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
     from ulscal.calib.intrinsics import calibrate_intrinsics
-    from ulscal.calib.laser_plane import calibrate_laser_plane
+    from ulscal.calib.laser_plane import RigStop, calibrate_laser_plane_stops
     from ulscal.jigs.targets import target_from_spec as parse_target
     from ulscal.geometry.transforms import invert
     from ulscal.jigs.models import load_jig
@@ -180,8 +257,23 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
         raise CalibrationError(f"{images / 'boards'}: {len(det.detections)} usable board views "
                                f"(rejected: {det.rejected}); the station needs at least 3, better 10–20")
     ds = det.detections
-    intr = calibrate_intrinsics([d.object_points for d in ds], [d.corners_px for d in ds], ds[0].image_size,
-                                names=[d.file for d in ds], holdout=max(2, len(ds) // 5))
+    hold = max(2, len(ds) // 5)
+    intr0 = calibrate_intrinsics([d.object_points for d in ds], [d.corners_px for d in ds], ds[0].image_size,
+                                 names=[d.file for d in ds], holdout=hold)
+    # The rig's home view joins them: its two perpendicular plates (a non-planar target) fix the
+    # principal point and the focal length better than planar views alone. It goes first, so
+    # that the held-out views (the last ones) stay board views.
+    from ulscal.calib.laser_plane import slide_axis_rig
+
+    off_path, on_path = images / "rig" / "laser_off.png", images / "rig" / "laser_on.png"
+    off = load_image(off_path)
+    on = load_image(on_path)
+    T_cam_rig_design = invert(np.asarray(rig_model.mount["T_rig_head"]) @ dev.T_head_cam_design)
+    _, X0, Q0 = rig_pose_from_image(off, off_path, rig_model, intr0.camera, T_cam_rig_design, with_corners=True)
+    rig_view = f"rig/{off_path.name}"
+    intr = calibrate_intrinsics([X0] + [d.object_points for d in ds], [Q0] + [d.corners_px for d in ds],
+                                ds[0].image_size, names=[rig_view] + [d.file for d in ds], holdout=hold,
+                                camera_guess=intr0.camera)
     cam = intr.camera
     _check(checks, "intrinsics RMS", intr.rms_px, thresholds.rms_px_max, unit="px")
     if intr.holdout is not None:
@@ -191,21 +283,24 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
            thresholds.focal_sigma_rel_max)
 
     # 2. camera pose in the rig → T_head_cam
-    off_path, on_path = images / "rig" / "laser_off.png", images / "rig" / "laser_on.png"
-    off = load_image(off_path)
-    on = load_image(on_path)
-    X, Q = [], []
-    for tp in rig_model.targets:
-        d = detect_corners(off, tp.target, name=f"{off_path.name} ({tp.name})", path=str(off_path))
-        X.append(tp.corners_rig()[d.ids])
-        Q.append(d.corners_px)
-    pose = estimate_pose(np.vstack(X), np.vstack(Q), cam, what=str(off_path))
+    pose, X0, Q0 = rig_pose_from_image(off, off_path, rig_model, cam, T_cam_rig_design, with_corners=True)
     T_rig_cam = invert(pose.T_cam_obj)
     T_head_cam = invert(np.asarray(rig_model.mount["T_rig_head"])) @ T_rig_cam
     _check(checks, "rig pose RMS", pose.rms_px, thresholds.rig_pose_rms_px_max, unit="px")
 
-    # 3. laser plane
-    lp = calibrate_laser_plane(on, off, cam, pose, rig_model.targets, names=(str(on_path), str(off_path)))
+    # 3. laser plane, from every rig stop (the first is the mounting position above)
+    stops = [RigStop(on, off, pose, (str(on_path), str(off_path)), X0, Q0)]
+    for st in meta.get("rig_stops", [])[1:]:
+        p_off, p_on = images / "rig" / st["laser_off"], images / "rig" / st["laser_on"]
+        im_off, im_on = load_image(p_off), load_image(p_on)
+        T_guess = pose.T_cam_obj.copy()            # the rig slid by slide_m along its axis
+        T_guess[:3, 3] += T_guess[:3, :3] @ (float(st.get("slide_m", 0.0)) * slide_axis_rig(rig_model.targets))
+        pose_k, Xk, Qk = rig_pose_from_image(im_off, p_off, rig_model, cam, T_guess, with_corners=True)
+        stops.append(RigStop(im_on, im_off, pose_k, (str(p_on), str(p_off)), Xk, Qk))
+    if len(stops) > 1:
+        _check(checks, "rig pose RMS, worst stop", max(st.rig_pose.rms_px for st in stops),
+               thresholds.rig_pose_rms_px_max, unit="px")
+    lp = calibrate_laser_plane_stops(stops, cam, rig_model.targets, intrinsics=intr)
     _check(checks, "laser plane RMS", lp.rms_m, thresholds.plane_rms_m_max, unit="m")
     _check(checks, "laser plane normal σ", np.degrees(lp.normal_sigma_rad), thresholds.plane_normal_sigma_deg_max, unit="deg")
     _check(checks, "laser plane offset σ", lp.offset_sigma_m, thresholds.plane_offset_sigma_m_max, unit="m")

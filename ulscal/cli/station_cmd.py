@@ -13,6 +13,9 @@ Run the factory calibration station on a station folder:
                         "head_scan": {"fixture": NAME, "frames": [{"file", "step", "direction"}]}}
   DIR/boards/*.png     views of a planar board (intrinsics)
   DIR/rig/laser_off.png, DIR/rig/laser_on.png    the back plate in the rig (T_head_cam, laser plane)
+  DIR/rig/stop_NN_laser_{off,on}.png   optional: more pairs with the rig slid along the line its two
+                       plates share (station.json "rig_stops": [{"slide_m", "laser_off", "laser_on"}]);
+                       every stop puts the line on fresh plate surface and all go into one plane fit
   DIR/head/*.png       the assembled scanner in its head fixture (axis, zero offset, backlash)
 
 With --sim the folder is first rendered on the virtual scanner of --device. Writes the
@@ -34,6 +37,9 @@ def add_station_parser(stages) -> None:
     s.add_argument("--report", metavar="DIR", help="write report.html / report.json with plots into DIR")
     s.add_argument("--sim", action="store_true", help="render the station images on the virtual scanner first")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated station (default: %(default)s)")
+    s.add_argument("--rig-stops", type=int, default=None, metavar="N",
+                   help="with --sim: rig stops for the laser plane, home + N-1 slide positions over ±25 mm "
+                        "(default: 21; the plane's σ falls as 1/√N)")
     s.add_argument("--thresholds", metavar="JSON", help="file of pass/fail limits overriding the defaults "
                    "(keys: rms_px_max, holdout_rms_px_max, coverage_min, focal_sigma_rel_max, rig_pose_rms_px_max, "
                    "plane_rms_m_max, plane_normal_sigma_deg_max, plane_offset_sigma_m_max, head_rms_m_max, backlash_arcmin_max)")
@@ -45,7 +51,7 @@ def add_station_parser(stages) -> None:
 def run_station_cmd(args) -> int:
     from pathlib import Path
 
-    from ulscal.calib.station import Thresholds, run_station, simulate_station
+    from ulscal.calib.station import Thresholds, rig_slides_m, run_station, simulate_station
     from ulscal.errors import UlscalError
 
     t0 = time.perf_counter()
@@ -57,7 +63,8 @@ def run_station_cmd(args) -> int:
             thresholds = Thresholds.from_dict(json.loads(Path(args.thresholds).read_text()))
         if args.sim:
             print(f"rendering the station on the virtual scanner ({args.device}) into {images}", file=sys.stderr)
-            simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress)
+            simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress,
+                             **({} if args.rig_stops is None else {"rig_slides": rig_slides_m(args.rig_stops)}))
         res = run_station(images, out, device=args.device, rig=args.rig, report_dir=args.report,
                           thresholds=thresholds, serial=args.serial, progress=not args.no_progress,
                           command_line=["ulscal", *sys.argv[1:]])

@@ -614,10 +614,11 @@ def box_surfaces(T_cam_obj, size_m, albedo: float, *, group: int | None = None, 
 
 def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_e: float | None = None,
                      background_albedo: float = 0.08, ambient: float = 0.5, vignetting: float = 0.1,
-                     spacing_px: float = 0.5) -> RigImage:
+                     spacing_px: float = 0.5, T_rig_head=None) -> RigImage:
     """Render the laser-off image of the calibration rig (in air, no ports).
 
-    The camera sits at ``T_rig_cam = rig.mount["T_rig_head"] @ device.T_head_cam``. Every rig
+    The camera sits at ``T_rig_cam = T_rig_head @ device.T_head_cam``, with the rig's mounting
+    ``rig.mount["T_rig_head"]`` unless ``T_rig_head`` (4×4) is given (e.g. a slid rig). Every rig
     object (boxes and plates, in their material's albedo) and every target (printed on its
     plate; it wins against the coplanar plate face) is rendered with visibility.
 
@@ -638,9 +639,11 @@ def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_
     NotImplementedError
         For rig objects other than boxes and plates.
     """
-    if "T_rig_head" not in rig.mount:
-        raise ValueError(f"rig {getattr(rig, 'name', '?')!r} has no mount 'T_rig_head' (has {sorted(rig.mount)})")
-    T_rig_cam = np.asarray(rig.mount["T_rig_head"], dtype=float) @ device.T_head_cam
+    if T_rig_head is None:
+        if "T_rig_head" not in rig.mount:
+            raise ValueError(f"rig {getattr(rig, 'name', '?')!r} has no mount 'T_rig_head' (has {sorted(rig.mount)})")
+        T_rig_head = rig.mount["T_rig_head"]
+    T_rig_cam = np.asarray(T_rig_head, dtype=float) @ device.T_head_cam
     T_cam_rig = invert(T_rig_cam)
     surfaces: list[Surface] = []
     for k, obj in enumerate(rig.objects):
