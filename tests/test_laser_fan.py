@@ -64,3 +64,49 @@ def test_fast_path_equals_the_exhaustive_search():
     assert v1.all() and v2.all()
     assert np.max(np.linalg.norm(p1 - p2, axis=1)) < 1e-11
     assert np.max(np.linalg.norm(p1 - f.gt.p_cam, axis=1)) < 1e-11
+
+
+def strongly_tilted_uls100():
+    """`uls100` with its laser window turned so that its normal is 20° out of the fan plane
+    (the device has 5.8°): a strongly curved refracted fan."""
+    dev = load_device("uls100")
+    y_l = dev.T_head_laser[:3, 1]                       # fan-plane normal in the head frame
+    a = np.arcsin(np.sin(np.radians(20.0))) - np.arcsin(y_l[2])
+    n_head = [np.sin(a), 0.0, np.cos(a)]               # turned about head y from (0, 0, 1)
+    dev = dev.with_overrides({"laser": {"window": {"normal_head": n_head}}})
+    tilt = np.degrees(np.arcsin(abs(dev.laser.window.normal_head @ dev.T_head_laser[:3, 1])))
+    assert tilt == pytest.approx(20.0, abs=0.5)
+    return dev
+
+
+@pytest.mark.parametrize("name", ["uls100", "wide", "tilted20"])
+def test_fast_path_equals_the_exhaustive_search_over_the_whole_image(name):
+    """Every 12th pixel of the image, rays that miss the fan (or meet it beyond 12 m) included:
+    the fan-angle solve and the bracketing search on the forward projection agree on which
+    rays hit, and where."""
+    dev = strongly_tilted_uls100() if name == "tilted20" else load_device(name)
+    rc = dev.refractive_camera(1.3405)
+    fan = LaserFan(dev.T_cam_laser, dev.laser_window(1.3405))
+    U, V = np.meshgrid(np.arange(0, dev.camera.width_px, 12.0), np.arange(0, dev.camera.height_px, 12.0))
+    o, d, ok = rc.pixel_to_water_ray(np.column_stack([U.ravel(), V.ravel()]))
+    assert ok.all()
+    p1, t1, v1 = fan.intersect(o, d)
+    p2, t2, v2 = fan.intersect_exhaustive(o, d)
+    assert 0.3 < v2.mean() < 1.0                       # hits and misses
+    assert np.array_equal(v1, v2)
+    assert np.max(np.linalg.norm(p1 - p2, axis=1)[v1]) < 1e-10
+    assert np.all(p1[~v1] == 0) and np.all(t1[~v1] == 0)
+
+
+def test_the_dry_fan_is_a_plane_in_closed_form():
+    dev = load_device("wide")
+    rc = dev.refractive_camera(1.34)
+    dry = LaserFan(dev.T_cam_laser, None)
+    U, V = np.meshgrid(np.arange(0, 1280, 40.0), np.arange(0, 1024, 40.0))
+    o, d, _ = rc.pixel_to_water_ray(np.column_stack([U.ravel(), V.ravel()]))
+    p1, _, v1 = dry.intersect(o, d)
+    p2, _, v2 = dry.intersect_exhaustive(o, d)
+    assert np.array_equal(v1, v2) and v1.any()
+    assert np.max(np.linalg.norm(p1 - p2, axis=1)[v1]) < 1e-10
+    n = dev.T_cam_laser[:3, 1]
+    assert np.max(np.abs(p1[v1] @ n - n @ dev.T_cam_laser[:3, 3])) < 1e-12

@@ -3,11 +3,28 @@
 For every profile (one frame: step index, approach direction, per-row stripe column) and every
 valid row ``v`` with column ``u``:
 
-1. pixel → ray in water through the camera port (`RefractiveCamera.pixel_to_water_ray`:
-   undistortion, closed-form Snell at every face);
-2. ray ∩ laser fan refracted by its window (`LaserFan.intersect`) → point in the camera frame;
-3. camera → head (``T_head_cam``) → body by the head pose of that step, approached in that
-   direction (`HeadKinematics`; backlash compensated unless told otherwise).
+1. pixel → point on the refracted laser fan, camera frame (`ScannerModel.triangulate`):
+
+   - the **exact path** (`ulscal.scanner.triangulation.triangulate_exact`): ray in water through
+     the camera port (`RefractiveCamera.pixel_to_water_ray`: undistortion, closed-form Snell at
+     every face), crossed with the fan refracted by its window (`LaserFan.intersect`: a secant
+     solve over the fan angle, closed-form per step, rounding-level exact; the fan is a curved
+     ruled surface when the window normal leaves the fan plane, as on `uls100`);
+   - the **fast path** (default): a per-row cubic Hermite table of that same map, built once per
+     model (the camera, ports, laser and water are rigid in the camera frame), cached on the
+     model, every interval certified against the exact path at build time
+     (`ulscal.scanner.triangulation.TriangulationTable`). Certified bound: 2e-8 m from the
+     exact path (measured ≤ 9e-9 m over every pixel of both reference devices, to 12 m);
+     pixels on non-integer rows, off the table or in uncertified intervals (rays that miss the
+     fan or run beyond 12 m and their neighbours) take the exact path. Throughput: see
+     `benchmarks/triangulation.py`.
+
+   Both give the point, its range along the ray in water and ``∂p/∂u``;
+2. camera → head (``T_head_cam``) → body by the head pose of that step, approached in that
+   direction (`HeadKinematics`; backlash compensated unless told otherwise): one rigid
+   transform per profile;
+3. per-point 1-σ: ``|∂p/∂u| σ_u`` with σ_u the stripe-centre noise (given, or estimated from the
+   stripe's own smoothness by `ulscal.laser.noise.stripe_noise_px`).
 
 `ScannerModel` holds what this needs, built from a calibration file and the water conditions
 (`from_calibration`) or from a device profile's true values (`from_device`, for the virtual
@@ -21,11 +38,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ulscal.camera.refractive import RefractiveCamera
-from ulscal.geometry.transforms import apply_points, invert, make_transform, R_from_rotvec
+from ulscal.errors import ShapeError
+from ulscal.geometry.transforms import invert, make_transform, R_from_rotvec
 from ulscal.laser.fan import LaserFan
 from ulscal.optics.flatport import FlatPort, PortLayer
 from ulscal.optics.glass import get_material
 from ulscal.scanner.kinematics import HeadKinematics
+from ulscal.scanner.triangulation import TriangulationTable, triangulate_exact
 
 __all__ = ["ScannerModel", "Cloud", "assemble_scan"]
 
@@ -41,7 +60,14 @@ class ScannerModel:
     fan : LaserFan
         Laser pose in the camera frame and its window (laser frame).
     T_head_cam : ndarray, shape (4, 4)
+        Camera frame in the head frame.
     kinematics : HeadKinematics
+
+    Notes
+    -----
+    The camera, port, fan and water of a model are fixed, so its pixel → ``p_cam`` map is
+    tabulated once, on first use (`triangulation_table`), and kept on the instance;
+    `without_backlash` shares it. A model for other water is another model (another table).
     """
 
     camera: RefractiveCamera
@@ -87,8 +113,50 @@ class ScannerModel:
         return cls(rc, fan, T_head_cam, kin)
 
     def without_backlash(self) -> "ScannerModel":
-        """The same model ignoring the gear backlash (for comparison)."""
-        return replace(self, kinematics=replace(self.kinematics, backlash_deg=0.0))
+        """The same model ignoring the gear backlash (for comparison); it shares the
+        triangulation table (which does not depend on the kinematics)."""
+        m = replace(self, kinematics=replace(self.kinematics, backlash_deg=0.0))
+        tab = self.__dict__.get("_triangulation_table")
+        if tab is not None:
+            object.__setattr__(m, "_triangulation_table", tab)
+        return m
+
+    def triangulation_table(self) -> TriangulationTable:
+        """The certified per-row lookup table of this model's pixel → ``p_cam`` map, built on
+        first use (≈ 0.3 s) and kept on the model (`ulscal.scanner.triangulation`)."""
+        tab = self.__dict__.get("_triangulation_table")
+        if tab is None:
+            tab = TriangulationTable.build(self.camera, self.fan)
+            object.__setattr__(self, "_triangulation_table", tab)
+        return tab
+
+    def triangulate(self, q_px, *, method: str = "table", jacobian: bool = True):
+        """Stripe pixels → points on the refracted fan, camera frame.
+
+        Parameters
+        ----------
+        q_px : array_like, shape (N, 2)
+            Stripe pixels ``(u, v)``.
+        method : {"table", "exact"}
+            The lookup table (pixels on integer image rows inside certified intervals; all
+            others take the exact path) or the exact path for every pixel.
+        jacobian : bool
+            Also return ``∂p_cam/∂u``.
+
+        Returns
+        -------
+        p_cam : ndarray, shape (N, 3), m
+        range_m : ndarray, shape (N,)
+            Distance along the ray in water from the camera port's outer face (m).
+        dp_du : ndarray, shape (N, 3), m/px, or None
+        valid : ndarray of bool, shape (N,)
+            Outputs are zeros where False (see `ulscal.scanner.triangulation.triangulate_exact`).
+        """
+        if method == "table":
+            return self.triangulation_table().lookup(self.camera, self.fan, q_px, jacobian=jacobian)
+        if method == "exact":
+            return triangulate_exact(self.camera, self.fan, q_px, jacobian=jacobian)
+        raise ValueError(f"method must be 'table' or 'exact'; got {method!r}")
 
 
 def _align_fan_to_plane(T_cam_laser, n_cal, d_cal):
@@ -132,7 +200,8 @@ class Cloud:
     sigma_m: np.ndarray
 
 
-def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = True) -> Cloud:
+def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = True,
+                  method: str = "table") -> Cloud:
     """Turn stripe profiles into one body-frame cloud (see the module docstring).
 
     Parameters
@@ -145,39 +214,63 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
         (`ulscal.laser.noise.stripe_noise_px`).
     compensate_backlash : bool
         Use the approach direction (True) or ignore the backlash (False).
+    method : {"table", "exact"}
+        Pixel → camera-frame point by the certified lookup table (default, exact to ≈ 1e-8 m,
+        see `ulscal.scanner.triangulation`) or by the exact path alone.
 
     Returns
     -------
     Cloud
+        Points of valid rows whose ray crosses the fan, in profile order, rows ascending.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``method`` or a direction other than ±1.
+    ShapeError
+        If ``u_px``, ``valid`` (and ``sigma_u_px``) of a profile differ in shape or are not 1-D.
     """
+    if method not in ("table", "exact"):
+        raise ValueError(f"method must be 'table' or 'exact'; got {method!r}")
     kin = model.kinematics if compensate_backlash else replace(model.kinematics, backlash_deg=0.0)
     from ulscal.laser.noise import stripe_noise_px
 
-    pts, frames, rows, us, ranges, sigmas = [], [], [], [], [], []
-    du = 0.01
+    ks, steps, dirs, rows, us, sigs = [], [], [], [], [], []
     for k, prof in enumerate(profiles):
         step, direction, u_px, valid = prof[:4]
         u_px = np.asarray(u_px, dtype=float)
         valid = np.asarray(valid, dtype=bool)
-        sig_u = np.asarray(prof[4], dtype=float) if len(prof) > 4 else stripe_noise_px(u_px, valid)
+        if u_px.ndim != 1 or valid.shape != u_px.shape:
+            raise ShapeError(f"profile {k}: u_px and valid must be 1-D of one length; got {u_px.shape}, {valid.shape}")
+        if len(prof) > 4:
+            sig_u = np.asarray(prof[4], dtype=float)
+            if sig_u.shape != u_px.shape:
+                raise ShapeError(f"profile {k}: sigma_u_px must have shape {u_px.shape}; got {sig_u.shape}")
         r = np.flatnonzero(valid)
         if r.size == 0:
             continue
-        q = np.column_stack([u_px[r], r.astype(float)])
-        o, d, ok = model.camera.pixel_to_water_ray(q)
-        p_cam, t, ok2 = model.fan.intersect(o, d)
-        o2, d2, ok3 = model.camera.pixel_to_water_ray(q + [du, 0.0])
-        p_cam2, _, ok4 = model.fan.intersect(o2, d2)
-        good = ok & ok2 & ok3 & ok4
-        T_body_cam = kin.T_body_head_at_step(int(step), int(direction)) @ model.T_head_cam
-        pts.append(apply_points(T_body_cam, p_cam[good]))
-        frames.append(np.full(int(good.sum()), k))
-        rows.append(r[good])
-        us.append(u_px[r][good])
-        ranges.append(t[good])
-        sigmas.append(np.linalg.norm(p_cam2[good] - p_cam[good], axis=1) / du * sig_u[r][good])
-    if not pts:
+        if len(prof) <= 4:
+            sig_u = stripe_noise_px(u_px, valid)
+        ks.append(k)
+        steps.append(int(step))
+        dirs.append(int(direction))
+        rows.append(r)
+        us.append(u_px[r])
+        sigs.append(sig_u[r])
+    if not ks:
         z = np.zeros(0)
         return Cloud(np.zeros((0, 3)), z.astype(int), z, z, z, z)
-    return Cloud(np.concatenate(pts), np.concatenate(frames), np.concatenate(rows).astype(float),
-                 np.concatenate(us), np.concatenate(ranges), np.concatenate(sigmas))
+    counts = np.array([r.size for r in rows])
+    row = np.concatenate(rows)
+    u = np.concatenate(us)
+    p_cam, t, dp_du, ok = model.triangulate(np.column_stack([u, row.astype(float)]), method=method)
+    # One rigid transform per profile: T_body_cam = T_body_head(step, direction) T_head_cam.
+    T_body_cam = kin.T_body_head_at_step(np.array(steps), np.array(dirs)) @ model.T_head_cam
+    p_body = np.empty_like(p_cam)
+    ends = np.cumsum(counts)
+    for i, (a, b) in enumerate(zip(ends - counts, ends)):
+        T = T_body_cam[i]
+        p_body[a:b] = p_cam[a:b] @ T[:3, :3].T + T[:3, 3]
+    frame = np.repeat(np.array(ks), counts)
+    sigma = np.linalg.norm(dp_du, axis=1) * np.concatenate(sigs)
+    return Cloud(p_body[ok], frame[ok], row[ok].astype(float), u[ok], t[ok], sigma[ok])
