@@ -23,3 +23,20 @@ def test_gaps_and_invalid_rows():
     est = stripe_noise_px(u, valid)
     assert np.all(est[~valid] == 0) and np.all(est[valid] > 0)
     assert np.median(est[valid]) == pytest.approx(0.1, rel=0.2)
+
+
+def test_batch_equals_one_profile_at_a_time():
+    from ulscal.laser.noise import stripe_noise_px
+
+    rng = np.random.default_rng(4)
+    U = 300 + np.cumsum(rng.normal(0, 0.03, (20, 300)), axis=1) + rng.normal(0, 0.15, (20, 300))
+    V = np.ones((20, 300), dtype=bool)
+    V[:, 100:120] = False               # a gap in the line
+    V[7, 200:] = False
+    V[3] = False                      # an empty profile
+    V[4, 10:] = False                 # too few rows for a local estimate
+    batch = stripe_noise_px(U, V)
+    one = np.array([stripe_noise_px(U[i], V[i]) for i in range(20)])
+    assert batch.shape == (20, 300) and np.array_equal(batch == 0, ~V)
+    assert np.allclose(batch, one, rtol=0, atol=1e-15)
+    assert np.median(batch[V]) == pytest.approx(0.15, rel=0.15)

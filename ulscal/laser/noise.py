@@ -17,12 +17,13 @@ __all__ = ["stripe_noise_px"]
 
 
 def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_px: float = 0.01) -> np.ndarray:
-    """Per-row 1-σ noise of a stripe profile (px), from its local smoothness.
+    """Per-row 1-σ noise of stripe profiles (px), from their local smoothness.
 
     Parameters
     ----------
-    u_px : ndarray, shape (H,)
-    valid : ndarray of bool, shape (H,)
+    u_px : ndarray, shape (..., H)
+        One profile (H,) or a batch of profiles (F, H), each estimated on its own.
+    valid : ndarray of bool, shape (..., H)
     half_window : int
         Rows on each side used for the local fit.
     floor_px : float
@@ -30,36 +31,50 @@ def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_
 
     Returns
     -------
-    sigma_px : ndarray, shape (H,)
+    sigma_px : ndarray, shape (..., H)
         σ_u for valid rows whose window holds ≥ 6 valid rows; the profile's median σ elsewhere
         (0 on invalid rows).
     """
     u = np.asarray(u_px, dtype=float)
     ok = np.asarray(valid, dtype=bool)
-    H = u.size
+    if ok.shape != u.shape or u.ndim < 1:
+        raise ValueError(f"u_px and valid must have one shape (..., H); got {u.shape} and {ok.shape}")
+    lead = u.shape[:-1]
+    H = u.shape[-1]
+    u = u.reshape(-1, H)
+    ok = ok.reshape(-1, H)
     h = int(half_window)
     n = 2 * h + 1
     x = np.arange(-h, h + 1, dtype=float)
     A = np.column_stack([np.ones(n), x, x * x])
     # residual-maker of the least-squares quadratic: r = (I - A (AᵀA)⁻¹ Aᵀ) y, for full windows
     P = np.eye(n) - A @ np.linalg.solve(A.T @ A, A.T)
-    up = np.pad(u, h)
-    okp = np.pad(ok, h)
-    U = sliding_window_view(up, n)          # (H, n)
-    M = sliding_window_view(okp, n)
-    full = M.all(axis=1)
-    R = U @ P.T                              # residuals of the centre-row window
-    mad = np.median(np.abs(R), axis=1)
+    up = np.pad(np.where(ok, u, 0.0), ((0, 0), (h, h)))
+    okp = np.pad(ok, ((0, 0), (h, h)))
+    U = sliding_window_view(up, n, axis=1)          # (F, H, n)
+    M = sliding_window_view(okp, n, axis=1)
+    full = M.all(axis=2)
+    R = U @ P.T                                     # residuals of the centre-row window
+    mad = np.median(np.abs(R), axis=2)
     sig = 1.4826 * mad / np.sqrt(np.mean(np.diag(P)))
     good = ok & full
-    # pool the variances of neighbouring rows (a 15-residual MAD alone scatters by ~20 %)
+    # pool the variances of neighbouring rows (a 15-residual MAD alone scatters by ~20 %):
+    # a running sum over ±pool rows by cumulative sums along each profile
     var = np.where(good, sig * sig, 0.0)
-    k = np.ones(2 * pool + 1)
-    num = np.convolve(var, k, mode="same")
-    den = np.convolve(good.astype(float), k, mode="same")
+
+    def window_sum(a):
+        c = np.cumsum(np.pad(a, ((0, 0), (pool + 1, pool))), axis=1)
+        return c[:, 2 * pool + 1:] - c[:, : -(2 * pool + 1)]
+
+    num = window_sum(var)
+    den = window_sum(good.astype(float))
     sig = np.sqrt(num / np.maximum(den, 1.0))
     good &= den >= 6
-    out = np.zeros(H)
-    med = float(np.median(sig[good])) if np.any(good) else floor_px
-    out[ok] = np.where(good[ok], np.maximum(sig[ok], floor_px), max(med, floor_px))
-    return out
+    sig_good = np.where(good, sig, np.nan)
+    has = good.any(axis=1)
+    med = np.full(u.shape[0], floor_px)
+    if has.any():
+        med[has] = np.nanmedian(sig_good[has], axis=1)
+    fill = np.maximum(med, floor_px)[:, None]
+    out = np.where(ok, np.where(good, np.maximum(sig, floor_px), fill), 0.0)
+    return out.reshape(*lead, H)

@@ -236,6 +236,7 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
     from ulscal.laser.noise import stripe_noise_px
 
     ks, steps, dirs, rows, us, sigs = [], [], [], [], [], []
+    pending = []
     for k, prof in enumerate(profiles):
         step, direction, u_px, valid = prof[:4]
         u_px = np.asarray(u_px, dtype=float)
@@ -250,13 +251,22 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
         if r.size == 0:
             continue
         if len(prof) <= 4:
-            sig_u = stripe_noise_px(u_px, valid)
+            # estimated below, all such profiles of one length in one batch
+            pending.append((len(ks), u_px, valid))
+            sig_u = None
         ks.append(k)
         steps.append(int(step))
         dirs.append(int(direction))
         rows.append(r)
         us.append(u_px[r])
-        sigs.append(sig_u[r])
+        sigs.append(None if sig_u is None else sig_u[r])
+    by_len: dict = {}
+    for i, u_px, valid in pending:
+        by_len.setdefault(u_px.size, []).append((i, u_px, valid))
+    for group in by_len.values():
+        est = stripe_noise_px(np.stack([g[1] for g in group]), np.stack([g[2] for g in group]))
+        for (i, _, _), s_u in zip(group, est):
+            sigs[i] = s_u[rows[i]]
     if not ks:
         z = np.zeros(0)
         return Cloud(np.zeros((0, 3)), z.astype(int), z, z, z, z)
