@@ -13,7 +13,7 @@ from ulscal import __version__
 
 EPILOG = """\
 conventions (frames, units, names): docs/conventions.md
-commands that are not here yet (scan, report, msis) arrive with their issues;
+commands that are not here yet (report, msis) arrive with their issues;
 `ulscal demo` always runs the longest chain that exists and says what it covers."""
 
 
@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_station_parser(add_calibrate_parser(sub))
     add_convert_parser(sub)
     add_sim_parser(sub)
+    from ulscal.cli.scan_cmd import add_scan_parser, add_sim_device_parser
+
+    add_scan_parser(sub)
+    add_sim_device_parser(sub)
     _add_water(sub)
     return parser
 

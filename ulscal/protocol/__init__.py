@@ -1,4 +1,4 @@
-"""The scanner wire protocol: profile records, framing, codec (and, later, the host client).
+"""The scanner wire protocol: profile records, framing, codec, and the host client.
 
 Specification: ``firmware_protocol/PROTOCOL.md``; every layout comes from the message table
 ``messages.json`` (`ulscal.protocol.table`). Knows nothing of the simulator; the firmware
@@ -19,6 +19,8 @@ src, dst, flags=0)``
 ``DeviceState``, ``ScanEnd``, ``ErrorFlag``
 ``FrameDecoder``, ``encode_frame``,         the frame layer (COBS + CRC-32 + header)
 ``decode_frame``, ``Frame``
+``ScannerClient``, ``ScanStream``, …        the host client on pyserial (`ulscal.protocol.client`;
+                                            imported on first use)
 ==========================================  ====================================================
 """
 
@@ -40,3 +42,19 @@ __all__ = ["encode_message", "decode_message", "MessageDecoder", "Message", "Bad
            "PROTOCOL_MAJOR", "PROTOCOL_MINOR", "HOST_ADDRESS", "BROADCAST_ADDRESS", "ProtocolError",
            "MessageTableError", "FramingError", "UnknownMessageError", "FieldError", "AddressError",
            "CorruptProfileError"]
+
+
+_CLIENT_NAMES = frozenset(("ScannerClient", "ScanStream", "DeviceInfo", "DeviceParams", "DeviceStatus", "LinkStats",
+                           "ProfileReceived", "ProfileLost", "ScanEnded", "DeviceErrorReport", "LinkError",
+                           "PortOpenError", "LinkLostError", "NoReplyError", "GarbageFloodError",
+                           "VersionMismatchError", "DeviceRestartedError", "DeviceNakError", "ProfileNotHeldError",
+                           "DeviceBusyError", "NotHomedError", "DeviceStalledError", "UnexpectedReplyError"))
+
+
+def __getattr__(name):
+    """The client API on first use (it imports pyserial; the codec does not need it)."""
+    if name in _CLIENT_NAMES:
+        from ulscal.protocol import client
+
+        return getattr(client, name)
+    raise AttributeError(f"module 'ulscal.protocol' has no attribute {name!r}")

@@ -30,8 +30,11 @@ kernel RS-485 mode, and speaks to one device address:
 - **scans**: `ScannerClient.scan_stream` iterates the profile stream of a scan the host
   started (§7). It detects loss by profile index (and counts seq gaps with
   `ulscal.protocol.SequenceTracker`), asks ``retransmit_profile`` for every missing index at
-  once, while the device still holds it, and reports a profile the device no longer holds as a
-  `ProfileLost` event — never silently. After ``scan_done`` it checks that every index of the
+  once, oldest first, while the device still holds it, and reports a profile the device no
+  longer holds as a `ProfileLost` event — never silently. (The device holds its *last*
+  ``max_held_profiles`` profiles and answers a request after the frame it is sending, so an
+  index that will have left the buffer by then — ``index ≤ newest received + 1 − max_held`` —
+  is reported lost without asking: that request slot saves the next index instead.) After ``scan_done`` it checks that every index of the
   scan arrived; if ``scan_done`` itself is lost, 3 profile periods + 0.5 s of silence make it
   poll ``get_status`` (§7). A device restart (SYNC frame, state BOOT) is a
   `DeviceRestartedError`.
@@ -57,6 +60,7 @@ Example
 from __future__ import annotations
 
 import select
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field, fields as dc_fields
@@ -342,8 +346,6 @@ class DeviceErrorReport:
 # =============================================================================== sizes
 def _max_field_bytes(f, *, n_rows: int | None, chunk_bytes: int | None) -> int:
     if f.type in FIXED_TYPES:
-        import struct
-
         return struct.calcsize("<" + FIXED_TYPES[f.type])
     if f.type == "str":
         return 1 + 255
@@ -683,6 +685,11 @@ class ScannerClient:
             self._pump(time.monotonic() + timeout, lambda m: False, until_inbox=True)
         return self._inbox.popleft() if self._inbox else None
 
+    def _latest_streamed_index(self) -> int:
+        """Highest profile index among the stream frames received and not yet consumed (−1: none)."""
+        self._pump(time.monotonic(), lambda m: False)          # take in what has arrived, without waiting
+        return max((m.profile.index for m in self._inbox if m.name == "profile"), default=-1)
+
     def drain_stream(self) -> list:
         """Take every stream message (profile, scan_done, error) received and not yet consumed."""
         out = list(self._inbox)
@@ -897,6 +904,39 @@ class ScannerClient:
         """Ask the device to stop its scan after the profile in progress (ack also when idle)."""
         self.command("stop_scan")
 
+    def stop_scan_and_collect(self, *, timeout_s: float = 30.0) -> list:
+        """Stop a running scan and return the profiles that still arrive before it ends.
+
+        For a scan this host did not start or lost track of (after a reconnect, or a host that
+        crashed): ``stop_scan``, then the stream is read until ``scan_done`` (or ``status`` no
+        longer says SCANNING). Returns the `ProfileRecord` objects received (the caller keeps
+        those it needs).
+
+        Raises
+        ------
+        DeviceStalledError
+            Still SCANNING after ``timeout_s``.
+        """
+        self._scanning = True
+        try:
+            self.stop_scan()
+            got = [m.profile for m in self.drain_stream() if m.name == "profile"]
+            end = time.monotonic() + timeout_s
+            while True:
+                m = self._next_stream_message(min(1.0, max(0.0, end - time.monotonic())))
+                if m is None:
+                    if self.get_status().state != DeviceState.SCANNING:
+                        return got
+                    if time.monotonic() >= end:
+                        raise DeviceStalledError(f"device {self._who()} still SCANNING {timeout_s:.0f} s after stop_scan")
+                    continue
+                if m.name == "profile":
+                    got.append(m.profile)
+                elif m.name == "scan_done":
+                    return got
+        finally:
+            self._scanning = False
+
     def retransmit_profile(self, index: int) -> ProfileRecord:
         """A held profile sent again (REPLAY); `ProfileNotHeldError` if it left the hold buffer."""
         self.stats.retransmit_requests += 1
@@ -1020,6 +1060,7 @@ class ScannerClient:
             self.start_scan(first_index)
         else:
             self._scanning = True
+        self._restart_seen = False          # the device accepted the scan: a restart from now on is news
         return ScanStream(self, first_index, n_profiles, stall_timeout_s=stall_timeout_s)
 
 
@@ -1037,7 +1078,7 @@ class ScanStream:
     first_index : int
         Index of the scan's first profile.
     n_profiles : int, optional
-        Profiles the scan will produce (known from the parameters); refines the end check.
+        Profiles the scan will produce (known from the parameters; informative).
     stall_timeout_s : float
         The device reports SCANNING but sends nothing for this long: `DeviceStalledError`.
 
@@ -1079,9 +1120,20 @@ class ScanStream:
         last_profile_t = time.monotonic()
         try:
             while True:
+                held = c.info.max_held_profiles if c.info is not None else None
                 while self.missing:
                     idx = next(iter(self.missing))
                     del self.missing[idx]
+                    latest = max(self.expected - 1, c._latest_streamed_index())
+                    if held is not None and idx <= latest + 1 - held:
+                        # the device holds its last `held` profiles; it has sent `latest` and is
+                        # sending the next one while our request travels (it answers after that
+                        # frame): this one will have left the buffer, asking would only cost the
+                        # request slot that saves the next one
+                        c.stats.lost_profiles += 1
+                        yield ProfileLost(idx, f"left the device's hold buffer ({held} profiles) before it could be "
+                                               f"asked for (the device has sent index {latest})")
+                        continue
                     try:
                         rec = c.retransmit_profile(idx)
                     except ProfileNotHeldError as e:

@@ -1,0 +1,271 @@
+"""`ulscal scan` (capture a scan from a scanner into a raw file) and `ulscal sim-device` (the
+firmware emulator on a pty or a TCP port)."""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+
+SCAN_HELP = """\
+Capture a scan: connect to the scanner (identify, protocol version, the calibration's serial
+number must be the device's), home the head if needed, scan the sector and write every profile
+once into an append-only raw capture (.ulsraw: one checksummed record per profile; every record
+reaches the kernel as it arrives and is fsynced every 64 records / 1 s by default, --fsync every
+for each record). Lost frames are asked again while the device holds them; profiles it no longer
+holds are re-acquired by scanning those steps again; a lost link is re-established. After a crash
+or Ctrl-C run the same command again: the capture resumes with only the missing profiles (the
+header must match: same device, calibration and sector).
+
+At the end the capture is converted to a point cloud (ulscal convert), unless --no-convert.
+
+PORT is a serial device (/dev/ttyUSB0, a pty from `ulscal sim-device`), a pyserial URL
+(socket://HOST:PORT, rfc2217://HOST:PORT) or `sim`: the firmware emulator in this process on the
+built-in virtual scanner (see --sim-*; the calibration must be of the simulated device).
+
+Sector angles are head angles in degrees: --sector=-85:85 (or --sector -85:85).
+Exit code 0: complete (and converted); 1: ended with profiles missing (resumable); 2: error;
+130: interrupted (resumable)."""
+
+SIM_DEVICE_HELP = """\
+Serve the virtual scanner over the wire protocol until killed (Ctrl-C / SIGTERM): a firmware
+emulator on a pseudo-terminal (default; prints its path — give it to `ulscal scan --port`) or
+on a TCP port (prints socket://HOST:PORT). The first line printed is `port: <path or URL>`.
+
+Sources: `rendered` (default) renders every frame of the scan with the physically based virtual
+scanner and detects the stripe onboard (≈ 0.1–0.5 s per frame: slower than 115200 baud);
+`synthetic` streams realistic synthetic stripes at the line rate (for throughput and long-scan
+tests; its cloud is not a scene). Both are deterministic per seed, step and direction.
+
+""" + "{faults}"
+
+_NEG_ARG = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+:-?[\d.]+$")
+
+
+def _sector(text: str):
+    import argparse
+
+    m = re.fullmatch(r"\s*(-?[\d.]+(?:[eE][-+]?\d+)?)\s*:\s*(-?[\d.]+(?:[eE][-+]?\d+)?)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected START:END in degrees, e.g. -85:85; got {text!r}")
+    return float(m.group(1)), float(m.group(2))
+
+
+def _add_sim_options(p) -> None:
+    g = p.add_argument_group("virtual scanner (ulscal sim-device, ulscal scan --port sim)")
+    g.add_argument("--sim-device", dest="sim_device", default="uls100",
+                   help="device profile of the simulated scanner (default: %(default)s)")
+    g.add_argument("--sim-scene", dest="sim_scene", default="test_jig",
+                   help="jig model name/path or wall:DISTANCE_M[:YAW_DEG] (default: %(default)s)")
+    g.add_argument("--sim-source", dest="sim_source", choices=("rendered", "synthetic"), default="rendered",
+                   help="rendered frames + onboard detection, or fast synthetic stripes (default: %(default)s)")
+    g.add_argument("--sim-seed", dest="sim_seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    g.add_argument("--sim-water-type", dest="sim_water_type", default="clear",
+                   choices=("clear", "coastal", "harbour", "pure"), help="optical water type (default: %(default)s)")
+    g.add_argument("--sim-fault", dest="sim_fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable; see `ulscal sim-device --help`)")
+    g.add_argument("--sim-held", dest="sim_held", type=int, default=2048,
+                   help="hold buffer of the simulated device, profiles (default: %(default)s)")
+    g.add_argument("--sim-motion-steps-per-s", dest="sim_motion", type=float, default=None,
+                   help="head speed of the simulated device, motor steps/s (default: the device profile's)")
+
+
+def add_scan_parser(sub) -> None:
+    """Register ``ulscal scan``."""
+    import argparse
+
+    p = sub.add_parser("scan", help="capture a scan from a scanner (or the built-in emulator) into a raw file",
+                       description=SCAN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    if hasattr(p, "_negative_number_matcher"):
+        p._negative_number_matcher = _NEG_ARG         # lets `--sector -85:85` through as a value
+    p.add_argument("--port", required=True, help="serial device, pyserial URL, or `sim`")
+    p.add_argument("--calibration", required=True, metavar="FILE", help="calibration file of the scanner (JSON)")
+    p.add_argument("--sector", required=True, type=_sector, metavar="A:B", help="first and last head angle, degrees")
+    p.add_argument("--step-deg", required=True, type=float, help="head angle between profiles, degrees (rounded to "
+                                                                   "whole motor steps)")
+    p.add_argument("--water-temp-c", "--temperature-c", dest="water_temp_c", type=float, default=10.0,
+                   help="water temperature, °C (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="FILE", help="raw capture to write or resume (.ulsraw)")
+    p.add_argument("--baud", type=int, default=115200, help="line rate, bit/s (default: %(default)s)")
+    p.add_argument("--address", type=int, default=1, help="device address 1..247 (default: %(default)s)")
+    p.add_argument("--rs485", action="store_true", help="kernel RS-485 mode (the driver switches the transmitter)")
+    p.add_argument("--timeout-s", type=float, default=None,
+                   help="fixed reply timeout per attempt, s (default: from the protocol's timing rules)")
+    p.add_argument("--fsync", choices=("every", "interval", "never"), default="interval",
+                   help="capture durability: fsync every record, every 64 records / 1 s, or at close "
+                        "(default: %(default)s)")
+    p.add_argument("--exposure-us", type=int, default=None, help="set the device's exposure, µs")
+    p.add_argument("--threshold-dn", type=int, default=None, help="set the onboard detector's threshold, DN")
+    p.add_argument("--gain-db", type=float, default=None, help="set the sensor gain, dB")
+    p.add_argument("--laser-power-pct", type=int, default=None, help="set the laser power, %%")
+    p.add_argument("--reconnect-timeout-s", type=float, default=60.0,
+                   help="how long to keep re-establishing a lost link, s (default: %(default)s)")
+    p.add_argument("--no-convert", action="store_true", help="do not convert the capture to a cloud at the end")
+    p.add_argument("--cloud", metavar="FILE", default=None,
+                   help="cloud to write at the end: .ply, .e57 or .las (default: the capture's name with .ply)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the session summary as JSON")
+    _add_sim_options(p)
+    p.set_defaults(func=run_scan_cmd)
+
+
+def add_sim_device_parser(sub) -> None:
+    """Register ``ulscal sim-device``."""
+    import argparse
+
+    from ulscal.sim.faults import FAULT_GRAMMAR
+
+    p = sub.add_parser("sim-device", help="serve the virtual scanner over the wire protocol (pty or TCP)",
+                       description=SIM_DEVICE_HELP.format(faults=FAULT_GRAMMAR),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
+    where.add_argument("--tcp", type=int, metavar="PORT", default=None, help="serve on this TCP port (0: any free)")
+    p.add_argument("--host", default="127.0.0.1", help="TCP address to listen on (default: %(default)s)")
+    p.add_argument("--device", default="uls100", help="device profile (default: %(default)s)")
+    p.add_argument("--scene", default="test_jig",
+                   help="jig model name/path or wall:DISTANCE_M[:YAW_DEG] (default: %(default)s)")
+    p.add_argument("--source", choices=("rendered", "synthetic"), default="rendered",
+                   help="what the head sees (default: %(default)s)")
+    p.add_argument("--baud", type=int, default=115200, help="line rate the device paces its bytes at (default: "
+                                                            "%(default)s)")
+    p.add_argument("--no-pacing", action="store_true", help="send as fast as the link takes bytes")
+    p.add_argument("--address", type=int, default=1, help="device address (default: %(default)s)")
+    p.add_argument("--serial-number", default=None, help="override the device's serial number")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    p.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--water-type", default="clear", choices=("clear", "coastal", "harbour", "pure"),
+                   help="optical water type (default: %(default)s)")
+    p.add_argument("--held", type=int, default=2048, help="hold buffer, profiles (default: %(default)s)")
+    p.add_argument("--motion-steps-per-s", type=float, default=None,
+                   help="head speed, motor steps/s (default: the device profile's)")
+    p.add_argument("--frame-rate-hz", type=float, default=None, help="camera frame-rate limit (default: none)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC", help="inject a fault (repeatable)")
+    p.add_argument("--truth-dir", default=None, metavar="DIR",
+                   help="rendered source: write the exact ground truth of every profile to DIR/step_<s>_<±1>.npz")
+    p.set_defaults(func=run_sim_device_cmd)
+
+
+# ------------------------------------------------------------------------------- building the emulator
+def build_emulator(*, device: str, scene: str, source: str, seed: int, temperature_c: float, salinity_psu: float,
+                   water_type: str, baud: int, pace: bool = True, address: int = 1, serial_number=None,
+                   held: int = 2048, motion_steps_per_s=None, frame_rate_hz=None, faults=(), truth_dir=None,
+                   tcp_port=None, host: str = "127.0.0.1"):
+    """An `ulscal.sim.emulator.EmulatedScanner` on a pty (``tcp_port`` None) or a TCP port."""
+    from ulscal.optics.water import Water
+    from ulscal.scanner.device import load_device
+    from ulscal.sim.emulator import (CachedSource, EmulatedScanner, EmulatorConfig, PtyLink, RenderedSource,
+                                     SyntheticSource, TcpLink, parse_fault_specs)
+
+    dev = load_device(device)
+    fc = parse_fault_specs(faults)
+    if source == "synthetic":
+        src = SyntheticSource.for_device(dev, seed=seed)
+    else:
+        from ulscal.cli.sim_cmd import scene_from_spec
+
+        sc, _ = scene_from_spec(scene)
+        src = CachedSource(RenderedSource(dev, sc, water=Water(temperature_c, salinity_psu), water_type=water_type,
+                                          seed=seed, truth_dir=truth_dir), max_profiles=512)
+    cfg = EmulatorConfig(address=address, serial_number=serial_number, baud=baud, pace=pace, max_held_profiles=held,
+                         motion_steps_per_s=motion_steps_per_s, frame_rate_hz=frame_rate_hz)
+    link = TcpLink(host, tcp_port) if tcp_port is not None else PtyLink()
+    return EmulatedScanner(src, link=link, config=cfg, faults=fc)
+
+
+def run_sim_device_cmd(args) -> int:
+    import signal
+    import threading
+
+    em = build_emulator(device=args.device, scene=args.scene, source=args.source, seed=args.seed,
+                        temperature_c=args.temperature_c, salinity_psu=args.salinity_psu, water_type=args.water_type,
+                        baud=args.baud, pace=not args.no_pacing, address=args.address,
+                        serial_number=args.serial_number, held=args.held, motion_steps_per_s=args.motion_steps_per_s,
+                        frame_rate_hz=args.frame_rate_hz, faults=args.fault, truth_dir=args.truth_dir,
+                        tcp_port=args.tcp, host=args.host)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"port: {em.port}", flush=True)
+    print(f"serving {em.source.device_name} ({em.serial_number}), address {em.config.address}, "
+          f"{em.config.baud} baud{'' if em.config.pace else ' (no pacing)'}, source: {em.source.description}"
+          + (f", faults: {em.faults}" if em.faults.any else ""), flush=True)
+    print(f"scan it: ulscal scan --port {em.port} --calibration CAL.json --sector=-20:20 --step-deg 0.5 "
+          "--out capture.ulsraw", flush=True)
+    em.start()
+    try:
+        while not stop.wait(1.0):
+            pass
+    finally:
+        em.stop()
+        print(f"stopped; {json.dumps({k: v for k, v in em.stats.items()})}", file=sys.stderr, flush=True)
+    return 0
+
+
+# ------------------------------------------------------------------------------- scan
+def run_scan_cmd(args) -> int:
+    from pathlib import Path
+
+    from ulscal.capture.session import ScanConfig, ScanSession
+
+    em = None
+    port = args.port
+    if port == "sim":
+        em = build_emulator(device=args.sim_device, scene=args.sim_scene, source=args.sim_source,
+                            seed=args.sim_seed, temperature_c=args.water_temp_c, salinity_psu=args.salinity_psu,
+                            water_type=args.sim_water_type, baud=args.baud if args.baud in _bauds() else 115200,
+                            held=args.sim_held, motion_steps_per_s=args.sim_motion, faults=args.sim_fault)
+        em.start()
+        port = em.port
+        print(f"ulscal scan: the emulator serves {em.source.device_name} ({em.serial_number}) on {port} "
+              f"({em.source.description})", file=sys.stderr, flush=True)
+    cfg = ScanConfig(port=port, calibration=args.calibration, out=args.out, sector_start_deg=args.sector[0],
+                     sector_end_deg=args.sector[1], step_deg=args.step_deg, temperature_c=args.water_temp_c,
+                     salinity_psu=args.salinity_psu, baud=args.baud, address=args.address, rs485=args.rs485,
+                     timeout_s=args.timeout_s, fsync=args.fsync, exposure_us=args.exposure_us,
+                     threshold_dn=args.threshold_dn, gain_db=args.gain_db, laser_power_pct=args.laser_power_pct,
+                     reconnect_timeout_s=args.reconnect_timeout_s,
+                     notes={"command": "ulscal scan", "sim": args.port == "sim"})
+    try:
+        try:
+            res = ScanSession(cfg, progress=not args.no_progress).run()
+        except KeyboardInterrupt:
+            print(f"ulscal scan: interrupted; the capture {args.out} is kept: run the same command to resume",
+                  file=sys.stderr)
+            return 130
+    finally:
+        if em is not None:
+            em.stop()
+    summary = {"scan": res.to_dict()}
+    s = res
+    print(f"captured {s.n_profiles} of {s.n_planned} profiles into {s.path} ({s.received} this session"
+          f"{', resumed' if s.resumed else ''}; retransmitted {s.retransmitted}, re-acquired {s.reacquired}, "
+          f"{s.profiles_per_s:.1f} profiles/s, link {100 * s.link_use:.0f} %)", file=sys.stderr)
+    if not s.complete:
+        print(f"ulscal scan: {len(s.missing)} planned profiles are missing (see the capture's gap event); run the "
+              "same command again to try them again", file=sys.stderr)
+        if args.json:
+            print(json.dumps(summary, indent=1, allow_nan=False))
+        return 1
+    if not args.no_convert:
+        from ulscal.cli.convert_cmd import convert_capture
+
+        cloud = Path(args.cloud) if args.cloud else Path(args.out).with_suffix(".ply")
+        conv = convert_capture(args.out, args.calibration, cloud, progress=not args.no_progress)
+        summary["convert"] = {k: conv[k] for k in ("output", "n_points", "n_profiles", "n_missing", "warnings")}
+        print(f"wrote {conv['n_points']} points to {cloud}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary, indent=1, allow_nan=False))
+    return 0
+
+
+def _bauds():
+    from ulscal.sim.emulator import SUPPORTED_BAUDS
+
+    return SUPPORTED_BAUDS
