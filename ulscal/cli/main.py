@@ -13,34 +13,49 @@ from ulscal import __version__
 
 EPILOG = """\
 conventions (frames, units, names): docs/conventions.md
-commands that are not here yet (report, msis) arrive with their issues;
-`ulscal demo` always runs the longest chain that exists and says what it covers."""
+the MSIS (imaging sonar) commands arrive with their issue;
+`ulscal demo` runs the whole chain on the virtual scanner."""
 
 
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the built-in end-to-end demonstration (no hardware needed)",
+        help="run the whole chain on the built-in virtual scanner (no hardware needed)",
         description=(
-            "Run the longest chain of ulscal that exists today on the built-in reference "
-            "device, with no hardware. Today that is the refraction-aware camera model: the "
-            "uls100 camera behind its flat port, every pixel traced into the water and back, "
-            "the error a pinhole model with a 1.333 focal scale would make, written as JSON "
-            "and a PNG plot. It says which stages of the full chain are not built yet."
+            "Run the whole chain of ulscal on the built-in virtual scanner, with no hardware: "
+            "(1) the refraction-aware camera model behind its flat port; (2) the factory station — "
+            "board views, the rig at its stops and a head scan rendered, then calibrated blind, "
+            "with its verdict and report; (3) the test jig scanned underwater through the firmware "
+            "emulator, which speaks the wire protocol on a pty, into a raw capture; (4) the capture "
+            "converted into a metric cloud and compared with the exact truth; (5) the jig report: "
+            "Table-1 lengths, VDI/VDE 2634-2 figures, deviation plots. Takes a few minutes; "
+            "everything lands in --out, with demo.json as the summary."
         ),
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
-    p.add_argument("--device", default="uls100", help="reference device profile (default: %(default)s)")
+    p.add_argument("--device", default="uls100", help="reference device profile: uls100 or wide (default: %(default)s)")
     p.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
     p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--step-deg", type=float, default=0.108, help="head step between profiles of the jig scan, degrees "
+                   "(default: %(default)s = 6 motor steps; coarser is faster, but the far boss edges need ≤ 0.108°; "
+                   "0.054° measures them best)")
+    p.add_argument("--sector", default="-76:74", metavar="A:B",
+                   help="head angles of the jig scan, degrees (default: %(default)s, the whole jig)")
+    p.add_argument("--rig-stops", type=int, default=None, metavar="N",
+                   help="rig stops of the factory station (default: 21)")
+    p.add_argument("--boards", type=int, default=14, metavar="N", help="board views of the station (default: %(default)s)")
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args) -> int:
     from ulscal.cli.demo import run_demo
 
-    return run_demo(args.out, device=args.device, temperature_c=args.temperature_c,
-                    salinity_psu=args.salinity_psu)
+    try:
+        a, b = (float(x) for x in args.sector.split(":"))
+    except ValueError:
+        raise SystemExit(f"ulscal demo: --sector must be A:B in degrees, e.g. -68:72; got {args.sector!r}") from None
+    return run_demo(args.out, device=args.device, temperature_c=args.temperature_c, salinity_psu=args.salinity_psu,
+                    step_deg=args.step_deg, sector_deg=(a, b), rig_stops=args.rig_stops, n_boards=args.boards)
 
 
 def _add_water(sub) -> None:
@@ -105,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_station_parser(add_calibrate_parser(sub))
     add_convert_parser(sub)
     add_sim_parser(sub)
+    from ulscal.cli.report_cmd import add_report_parser
+    add_report_parser(sub)
     from ulscal.cli.scan_cmd import add_scan_parser, add_sim_device_parser
 
     add_scan_parser(sub)
