@@ -1,24 +1,23 @@
-"""`ulscal demo`: the longest end-to-end chain that exists, on the built-in reference device.
+"""`ulscal demo`: the whole chain on the built-in virtual scanner, no hardware.
 
-Stages that exist today:
+Stages:
 
-1. the refraction-aware camera model: the reference device's camera (pinhole + distortion)
-   behind its flat port, with the water index from the given temperature and salinity; every
-   4th pixel traced into the water (closed-form back-projection) and back (exact forward
-   projection); what a pinhole with the focal length scaled by n_water gets wrong
-   (``flatport_demo.json``, ``flatport_error.png``);
-2. the virtual scanner: the factory rig images (laser off and on, in air) with their true
-   corners, and an underwater sector scan of the test jig through both ports with the exact
-   ground truth of every stripe row (``virtual_scanner/``, ``scan_ground_truth.png``);
-3. the factory calibration station on the virtual scanner: board views, rig images and a head
-   scan rendered, then calibrated blind (intrinsics, T_head_cam, laser plane, head axis and
-   backlash), checked against the truth, verdict, ``calibration/cal.json`` and its report;
-4. the test-jig scan of stage 2 converted with that calibration into a metric cloud
-   (``cloud.ply``: stripe detection, port, refracted fan, head kinematics) and compared point by
-   point with the simulator's truth.
+1. the refraction-aware camera model: the reference device's camera behind its flat port, every
+   4th pixel traced into the water and back; what a pinhole with the focal length scaled by
+   n_water gets wrong (``flatport_demo.json``, ``flatport_error.png``);
+2. the factory calibration station on the virtual scanner: board views, the rig at its stops
+   (laser off and on) and a head scan rendered, then calibrated blind — intrinsics,
+   T_head_cam, laser plane, head axis and backlash — with its verdict, checked against the
+   device's truth (``calibration/cal.json``, ``calibration/report/``);
+3. the field scan: the firmware emulator serves the virtual scanner in the water of the test
+   jig over a pty, speaking the wire protocol; ``ulscal scan``'s session drives it and writes the
+   raw capture (``capture.ulsraw``; the emulator's exact truth in ``scan_truth/``);
+4. the capture converted with the station's calibration into a metric cloud (``cloud.ply`` +
+   ``cloud.ply.meta.json``) and compared point by point with the truth (``scan_cloud.png``);
+5. the jig report: registration to the test jig's model, Table-1 lengths, VDI/VDE 2634-2
+   figures, deviations (``report/report.html``, ``report/report.json``).
 
-Capture over the wire protocol and the jig report are later stages; the demo lists them as not
-yet built rather than pretending.
+The summary is ``demo.json``; a table of the main figures is printed at the end.
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ import numpy as np
 
 from ulscal import __version__
 
-NOT_YET = ["wire protocol, firmware emulator and capture", "jig registration and measurement report"]
 
 
 def reference_camera(device: str, n_water: float):
@@ -54,8 +52,16 @@ def reference_camera(device: str, n_water: float):
     return RefractiveCamera(cam, port)
 
 
-def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, salinity_psu: float = 35.0) -> int:
-    """Run the demo stages into ``out_dir``; returns the exit code."""
+DEFAULT_SECTOR_DEG = (-76.0, 74.0)   # the whole jig, both outer boss columns
+
+
+def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, salinity_psu: float = 35.0,
+             step_deg: float = 0.108, sector_deg=DEFAULT_SECTOR_DEG, rig_stops: int | None = None,
+             n_boards: int = 14) -> int:
+    """Run the demo stages into ``out_dir``; returns the exit code (0: the chain ran).
+
+    ``step_deg``/``sector_deg``: the test-jig scan; ``rig_stops``/``n_boards``: the station
+    (defaults: the station's, `ulscal.calib.station.DEFAULT_RIG_STOPS`)."""
     from ulscal.optics.water import Water
 
     out = Path(out_dir)
@@ -67,7 +73,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     hfov, vfov = cam.fov_deg()
     print(f"ulscal {__version__} demo — device {device} ({cam.width_px}×{cam.height_px}, "
           f"{hfov:.0f}°×{vfov:.0f}° in air), water {temperature_c} °C, {salinity_psu} PSU, n = {n_w:.5f}")
-    print("stage 1/4: refraction-aware camera model")
+    print("stage 1/5: refraction-aware camera model")
 
     u, v = np.meshgrid(np.arange(0, cam.width_px, 4.0), np.arange(0, cam.height_px, 4.0))
     q = np.stack([u, v], axis=-1)
@@ -102,7 +108,6 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
             "max_px": float(err_px[good].max()), "rms_px": float(np.sqrt(np.mean(err_px[good] ** 2))),
             "max_lateral_mm": float(lateral_mm[good].max()),
         },
-        "not_yet_built": NOT_YET,
     }
     (out / "flatport_demo.json").write_text(json.dumps(summary, indent=2))
     _plot(out / "flatport_error.png", err_px, lateral_mm, good, device, n_w, (cam.width_px, cam.height_px))
@@ -111,70 +116,36 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     print(f"  a pinhole with f × {n_w:.3f} is wrong by up to {summary['scaled_pinhole_error_at_1m']['max_px']:.1f} px "
           f"({summary['scaled_pinhole_error_at_1m']['max_lateral_mm']:.1f} mm at 1 m) at the image corners")
     print(f"  wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
-    summary["virtual_scanner"] = _virtual_scanner_stage(out, device, water)
-    summary["calibration"] = _calibration_stage(out, device)
-    summary["cloud"] = _cloud_stage(out)
-    (out / "demo.json").write_text(json.dumps(summary, indent=2))
-    print(f"summary: {out / 'demo.json'}")
-    print("not built yet: " + "; ".join(NOT_YET))
+    t_stage = time.perf_counter()
+    summary["calibration"] = _calibration_stage(out, device, rig_stops=rig_stops, n_boards=n_boards)
+    summary["calibration"]["seconds"] = time.perf_counter() - t_stage
+    t_stage = time.perf_counter()
+    summary["scan"] = _scan_stage(out, device, water, sector_deg, step_deg)
+    summary["scan"]["seconds"] = time.perf_counter() - t_stage
+    t_stage = time.perf_counter()
+    summary["cloud"] = _cloud_stage(out, device)
+    summary["cloud"]["seconds"] = time.perf_counter() - t_stage
+    t_stage = time.perf_counter()
+    summary["report"] = _report_stage(out)
+    summary["report"]["seconds"] = time.perf_counter() - t_stage
+    from ulscal.io.files import to_plain
+
+    (out / "demo.json").write_text(json.dumps(to_plain(summary), indent=2))
+    _print_summary(out, summary)
     return 0
 
 
-def _virtual_scanner_stage(out: Path, device: str, water) -> dict:
-    """Stage 2: factory rig images and an underwater scan of the test jig, with ground truth."""
-    from tqdm import tqdm
-
-    from ulscal.jigs.models import load_jig
-    from ulscal.scanner.device import load_device
-    from ulscal.scanner.kinematics import scan_steps
-    from ulscal.cli.sim_cmd import scene_from_spec
-    from ulscal.sim.output import ScanWriter, write_png
-    from ulscal.sim.rig import render_rig_pair
-    from ulscal.sim.stripe import VirtualScanner
-
-    print("stage 2/4: virtual scanner (physically based frames with exact ground truth)")
-    vs_dir = out / "virtual_scanner"
-    (vs_dir / "rig").mkdir(parents=True, exist_ok=True)
-    dev = load_device(device)
-    rig = load_jig(f"calibration_rig_{dev.name}")
-    off, on = render_rig_pair(dev, rig, seed=0)
-    write_png(vs_dir / "rig" / "laser_off.png", off.image)
-    write_png(vs_dir / "rig" / "laser_on.png", on.image)
-    n_corners = int(sum(np.sum(v) for v in off.corners_visible.values()))
-    print(f"  factory rig {rig.name}: laser-off and laser-on images, {n_corners} true corners, "
-          f"{on.gt.rows.size} true stripe rows -> {vs_dir / 'rig'}")
-    scene, info = scene_from_spec("test_jig")
-    vs = VirtualScanner(dev, scene, water=water)
-    steps, dirs = scan_steps(vs.kin.step_for_angle(-40.0), vs.kin.step_for_angle(40.0), int(round(2.0 / vs.kin.step_deg)))
-    exposure = vs.auto_exposure_us(0.0)
-    w = ScanWriter(vs_dir / "scan", {"schema": "ulscal.simscan/1", "device": dev.name, "serial_number": dev.serial_number,
-                                      "scene": info, "exposure_us": exposure, "n_water": vs.n_water})
-    pts, rng_m = [], []
-    for f in tqdm(vs.scan(steps, dirs, exposure_us=exposure), total=steps.size, desc="  scanning the test jig",
-                  unit="frame"):
-        w.add(f)
-        pts.append(f.gt.p_body)
-        rng_m.append(np.linalg.norm(f.gt.p_cam, axis=1))
-    w.close()
-    P = np.concatenate(pts)
-    R = np.concatenate(rng_m)
-    _plot_cloud(out / "scan_ground_truth.png", P, R, dev.name)
-    print(f"  test jig scan: {steps.size} frames over ±40°, {P.shape[0]} true points at {R.min():.2f}–{R.max():.2f} m "
-          f"-> {vs_dir / 'scan'}, picture {out / 'scan_ground_truth.png'}")
-    return {"rig": {"name": rig.name, "true_corners": n_corners, "true_stripe_rows": int(on.gt.rows.size)},
-            "scan": {"frames": int(steps.size), "true_points": int(P.shape[0]), "range_m": [float(R.min()), float(R.max())],
-                     "exposure_us": exposure}}
-
-
-def _calibration_stage(out: Path, device: str) -> dict:
-    """Stage 3: the factory station on the virtual scanner, and its errors against the truth."""
-    from ulscal.calib.station import run_station, simulate_station
+def _calibration_stage(out: Path, device: str, *, rig_stops=None, n_boards: int = 14) -> dict:
+    """Stage 2: the factory station on the virtual scanner, and its errors against the truth."""
+    from ulscal.calib.station import DEFAULT_RIG_STOPS, rig_slides_m, run_station, simulate_station
     from ulscal.geometry.transforms import rotation_angle
     from ulscal.scanner.device import load_device
 
-    print("stage 3/4: factory calibration station on the virtual scanner")
+    stops = DEFAULT_RIG_STOPS if rig_stops is None else int(rig_stops)
+    print(f"stage 2/5: factory calibration station on the virtual scanner ({n_boards} board views, "
+          f"{stops} rig stops, head scan)")
     cdir = out / "calibration"
-    images = simulate_station(device, cdir / "station_images", seed=0)
+    images = simulate_station(device, cdir / "station_images", seed=0, n_boards=n_boards, rig_slides=rig_slides_m(stops))
     res = run_station(images, cdir / "cal.json", device=device, report_dir=cdir / "report", progress=False)
     dev = load_device(device)
     cal = res.calibration.to_dict()
@@ -189,6 +160,7 @@ def _calibration_stage(out: Path, device: str) -> dict:
         "T_head_cam_deg": float(np.degrees(rotation_angle(T[:3, :3].T @ dev.T_head_cam[:3, :3]))),
         "laser_normal_deg": float(np.degrees(np.arccos(min(1.0, float(np.dot(lp["normal"], n_true)))))),
         "laser_offset_mm": float((lp["offset_m"] - n_true @ dev.T_cam_laser[:3, 3]) * 1e3),
+        **_plane_errors_in_head(lp, T, n_true, dev),
         "head_axis_deg": float(np.degrees(np.arccos(min(1.0, float(np.dot(cal["head"]["axis_body"], dev.head.axis_body)))))),
         "backlash_arcmin": cal["stepper"]["backlash_arcmin"] - dev.head.backlash_arcmin,
     }
@@ -198,31 +170,114 @@ def _calibration_stage(out: Path, device: str) -> dict:
           f"{lp['sigma_offset_m'] * 1e3:.3f} mm -> {cdir / 'cal.json'}, report {cdir / 'report' / 'report.html'}")
     print("  errors against the virtual device's truth: "
           f"fx {errors['fx_rel'] * 100:+.3f} %, T_head_cam {errors['T_head_cam_mm']:.2f} mm / {errors['T_head_cam_deg']:.3f}°, "
-          f"laser normal {errors['laser_normal_deg']:.4f}°, offset {errors['laser_offset_mm']:+.3f} mm, "
+          f"laser normal {errors['laser_normal_deg']:.4f}°, offset {errors['laser_offset_mm']:+.3f} mm in the camera frame "
+          f"({errors['laser_normal_head_deg']:.4f}°, {errors['laser_offset_head_mm']:+.3f} mm relative to the head), "
           f"head axis {errors['head_axis_deg']:.3f}°, backlash {errors['backlash_arcmin']:+.2f}′")
     return {"verdict": verdict, "checks": res.checks, "errors_vs_truth": errors, "file": str(cdir / "cal.json")}
 
 
-def _cloud_stage(out: Path) -> dict:
-    """Stage 4: the scan converted with the station's calibration, against the truth."""
-    from ulscal.cli.convert_cmd import convert_scan
+def _plane_errors_in_head(lp, T_head_cam, n_true, dev) -> dict:
+    """The calibrated laser plane against the truth relative to the head (where an error of the
+    camera frame itself, e.g. of the principal point, cancels against T_head_cam)."""
+    from ulscal.calib.laser_plane import plane_in_frame
+
+    nh, dh = plane_in_frame(np.asarray(lp["normal"], dtype=float), float(lp["offset_m"]), T_head_cam)
+    nt, dt = plane_in_frame(n_true, float(n_true @ dev.T_cam_laser[:3, 3]), dev.T_head_cam)
+    return {"laser_normal_head_deg": float(np.degrees(np.arccos(min(1.0, float(nh @ nt))))),
+            "laser_offset_head_mm": float((dh - dt) * 1e3)}
+
+
+def _scan_stage(out: Path, device: str, water, sector_deg, step_deg: float) -> dict:
+    """Stage 3: the test jig scanned through the firmware emulator over a pty."""
+    from ulscal.capture.session import ScanConfig, ScanSession
+    from ulscal.cli.scan_cmd import build_emulator
+
+    a, b = (float(x) for x in sector_deg)
+    n = int(round(abs(b - a) / step_deg)) + 1
+    print(f"stage 3/5: field scan of the test jig through the firmware emulator ({a:g}° to {b:g}° at "
+          f"{step_deg:g}°, ≈ {n} profiles, rendered and detected onboard, streamed over a pty)")
+    capture = out / "capture.ulsraw"
+    for old in [capture, *out.glob("capture.ulsraw.*")]:
+        if old.exists():
+            old.unlink()               # a fresh scan (a kept file would be resumed)
+    baud = 921600
+    em = build_emulator(device=device, scene="test_jig", source="rendered", seed=0, temperature_c=water.temperature_c,
+                        salinity_psu=water.salinity_psu, water_type="clear", baud=baud, truth_dir=out / "scan_truth")
+    em.start()
+    try:
+        cfg = ScanConfig(port=em.port, calibration=out / "calibration" / "cal.json", out=capture, sector_start_deg=a,
+                         sector_end_deg=b, step_deg=step_deg, temperature_c=water.temperature_c,
+                         salinity_psu=water.salinity_psu, baud=baud, notes={"command": "ulscal demo"})
+        res = ScanSession(cfg, progress=True).run()
+    finally:
+        em.stop()
+    print(f"  {res.n_profiles}/{res.n_planned} profiles in {res.duration_s:.0f} s ({res.profiles_per_s:.1f} profiles/s, "
+          f"the renderer is the limit; link {100 * res.link_use:.0f} % of {baud} baud) -> {capture}")
+    if not res.complete:
+        raise SystemExit(f"ulscal demo: the scan is missing {len(res.missing)} profiles")
+    return {"file": str(capture), **{k: v for k, v in res.to_dict().items() if k not in ("link_stats", "device")}}
+
+
+def _cloud_stage(out: Path, device: str) -> dict:
+    """Stage 4: the capture converted with the station's calibration, against the truth."""
+    from ulscal.capture.rawfile import read_header
+    from ulscal.cli.convert_cmd import convert_capture
     from ulscal.io.clouds import read_cloud
 
-    print("stage 4/4: scan → metric cloud with the calibration, against the truth")
-    scan = out / "virtual_scanner" / "scan"
-    n = convert_scan(scan, out / "calibration" / "cal.json", out / "cloud.ply", progress=False)
-    c = read_cloud(out / "cloud.ply")
-    with np.load(scan / "ground_truth.npz") as z:
-        truth = {(int(f), int(r)): p for f, r, p in zip(z["frame"], z["row"], z["p_body"])}
+    print("stage 4/5: capture → metric cloud with the station's calibration, against the truth")
+    capture, cloud = out / "capture.ulsraw", out / "cloud.ply"
+    conv = convert_capture(capture, out / "calibration" / "cal.json", cloud, progress=False)
+    c = read_cloud(cloud)
+    steps = read_header(capture).notes["scan_steps"]
+    truth = {}
+    for i in range(steps["n_profiles"]):
+        st = steps["first_step"] + steps["direction"] * steps["step_size_steps"] * i
+        f = out / "scan_truth" / f"step_{st}_{steps['direction']:+d}.npz"
+        if f.exists():
+            with np.load(f) as z:
+                truth.update({(i, int(r)): p for r, p in zip(z["rows"], z["p_body"])})
     keys = list(zip(c["frame"].astype(int).tolist(), c["row_px"].astype(int).tolist()))
     have = np.array([k in truth for k in keys])
     err = np.linalg.norm(c["xyz"][have] - np.array([truth[k] for k, h in zip(keys, have) if h]), axis=1)
+    rng_m = c["range_m"][have]
     within = float(np.mean(err <= c["sigma_m"][have]))
-    res = {"points": n, "matched": int(have.sum()), "error_median_mm": float(np.median(err) * 1e3),
-           "error_p95_mm": float(np.percentile(err, 95) * 1e3), "fraction_within_1sigma": within}
-    print(f"  {n} points -> {out / 'cloud.ply'}; against the truth: median {res['error_median_mm']:.2f} mm, "
-          f"95 % {res['error_p95_mm']:.2f} mm, {100 * within:.0f} % within their reported 1-σ")
+    n = int(c["xyz"].shape[0])
+    res = {"file": str(cloud), "points": n, "matched": int(have.sum()), "error_median_mm": float(np.median(err) * 1e3),
+           "error_rms_mm": float(np.sqrt(np.mean(err**2)) * 1e3), "error_p95_mm": float(np.percentile(err, 95) * 1e3),
+           "fraction_within_1sigma": within, "range_m": [float(rng_m.min()), float(rng_m.max())],
+           "convert_s": conv.get("timings_s", conv.get("seconds"))}
+    _plot_cloud(out / "scan_cloud.png", c["xyz"], c["range_m"], device)
+    print(f"  {n} points -> {cloud}; against the truth: median {res['error_median_mm']:.2f} mm, "
+          f"95 % {res['error_p95_mm']:.2f} mm, {100 * within:.0f} % within their reported 1-σ; picture {out / 'scan_cloud.png'}")
     return res
+
+
+def _report_stage(out: Path) -> dict:
+    """Stage 5: the jig report of the cloud."""
+    from ulscal.metrology import run_report
+
+    print("stage 5/5: jig report (registration, Table-1 lengths, VDI/VDE 2634-2 figures, deviations)")
+    rep = run_report(out / "cloud.ply", "test_jig", out / "report")
+    return rep
+
+
+def _print_summary(out: Path, summary: dict) -> None:
+    cal, cl, rep = summary["calibration"], summary["cloud"], summary["report"]
+    rows = [("calibration verdict", cal["verdict"], str(Path(cal["file"]))),
+            ("scan profiles", f"{summary['scan']['n_profiles']}", summary["scan"]["file"]),
+            ("cloud points", f"{cl['points']}", cl["file"]),
+            ("cloud error vs truth", f"median {cl['error_median_mm']:.2f} mm, 95 % {cl['error_p95_mm']:.2f} mm", ""),
+            ("report verdict", str(rep.get("verdict", "?")), str(out / "report" / "report.html"))]
+    feats = rep.get("features", [])
+    for f in feats:
+        if f.get("measured_mm") is not None and f.get("nominal_mm") is not None:
+            rows.append((f"  {f['name']}", f"{f['measured_mm']:.3f} mm (dev {f['deviation_mm']:+.3f}, tol ±{f.get('tolerance_mm', float('nan')):g})",
+                         "pass" if f.get("pass") else ("FAIL" if f.get("pass") is False else "")))
+    w = max(len(r[0]) for r in rows)
+    print("\nsummary")
+    for name, val, where in rows:
+        print(f"  {name:<{w}}  {val:<48} {where}")
+    print(f"everything is in {out}; the summary is {out / 'demo.json'}")
 
 
 def _plot_cloud(path: Path, P, R, device: str) -> None:
@@ -239,7 +294,7 @@ def _plot_cloud(path: Path, P, R, device: str) -> None:
         ax.set_xlabel(lab[0])
         ax.set_ylabel(lab[1])
     fig.colorbar(sc, ax=axes, label="range from the camera, m")
-    fig.suptitle(f"{device}: true surface points of a simulated test-jig scan (body frame; top and front views)")
+    fig.suptitle(f"{device}: the test-jig scan as converted (body frame; top and front views)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
