@@ -73,8 +73,6 @@ def write_cloud_chunks(path, chunks, *, T_world_body=None) -> Path:
     the chunks plus one chunk's record array. E57 and LAS join the chunks and call `write_cloud`
     (``T_world_body`` as there).
     """
-    import os
-    import tempfile
 
     path = Path(path)
     chunks = list(chunks)
@@ -111,28 +109,20 @@ def write_cloud_chunks(path, chunks, *, T_world_body=None) -> Path:
               + "".join(f"property {names[t]} {name}\n" for name, t in fields) + "end_header\n")
     dt = np.dtype(fields)
     lim = np.iinfo(np.int32)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header.encode("ascii"))
-            for c in chunks:
-                xyz = np.asarray(c["xyz"], dtype=np.float64)
-                rec = np.empty(xyz.shape[0], dtype=dt)
-                rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-                for k in attrs:
-                    a = np.asarray(c[k])
-                    if dt[k] == np.dtype("<i4") and a.size and (a.min() < lim.min or a.max() > lim.max):
-                        raise CloudFormatError(f"{path}: integer attribute {k!r} exceeds the int32 range of PLY int")
-                    rec[k] = a
-                f.write(rec.data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from ulscal.io.files import atomic_output
+
+    with atomic_output(path, fsync=False, mode=0o644) as f:
+        f.write(header.encode("ascii"))
+        for c in chunks:
+            xyz = np.asarray(c["xyz"], dtype=np.float64)
+            rec = np.empty(xyz.shape[0], dtype=dt)
+            rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            for k in attrs:
+                a = np.asarray(c[k])
+                if dt[k] == np.dtype("<i4") and a.size and (a.min() < lim.min or a.max() > lim.max):
+                    raise CloudFormatError(f"{path}: integer attribute {k!r} exceeds the int32 range of PLY int")
+                rec[k] = a
+            f.write(rec.data)
     return path
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import tempfile
@@ -39,17 +40,22 @@ def to_plain(x, *, nonfinite: str = "keep"):
     return x
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write a file so that it is either complete or absent: temp file in the same folder,
-    flushed and fsync'ed, then moved onto ``path`` (the previous file survives a failure)."""
+@contextlib.contextmanager
+def atomic_output(path, *, fsync: bool = True, mode: int | None = None):
+    """Open a temp file next to ``path`` for writing (binary); on a clean exit it is flushed,
+    fsync'ed (if ``fsync``), given ``mode`` (e.g. 0o644) and moved onto ``path``; on any error it
+    is removed and the previous file, if any, survives. The file is complete or absent."""
     path = Path(path)
     d = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=d)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
             f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                os.fsync(f.fileno())
+        if mode is not None:
+            os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -57,6 +63,12 @@ def atomic_write_bytes(path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write a file so that it is either complete or absent (`atomic_output`)."""
+    with atomic_output(path) as f:
+        f.write(data)
 
 
 def atomic_write_text(path, text: str) -> None:
