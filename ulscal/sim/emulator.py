@@ -286,7 +286,8 @@ class RenderedSource(ProfileSource):
         Write the exact ground truth of every rendered profile to
         ``truth_dir/step_<step>_<+1|-1>.npz`` (``rows`` int, ``u_px`` px, ``p_body`` m, body frame).
     exposure_us : float, optional
-        Default exposure; None: the auto exposure at the middle of the sector.
+        Default exposure; None: the shortest auto exposure over the head's sector (probed every
+        10°), so the brightest surface of the scene does not clip.
     """
 
     def __init__(self, device, scene, *, water=None, water_type: str = "clear", seed: int = 0,
@@ -313,8 +314,13 @@ class RenderedSource(ProfileSource):
         self.max_dn = device.sensor.max_dn
         self._scanners: dict = {}
         self._vs = self._scanner(0.0, 100)
-        self._exposure = float(exposure_us) if exposure_us is not None else self._vs.auto_exposure_us(
-            0.5 * (h.sector_deg[0] + h.sector_deg[1]) if abs(h.sector_deg[0] + h.sector_deg[1]) > 1 else 0.0)
+        if exposure_us is not None:
+            self._exposure = float(exposure_us)
+        else:
+            # The firmware's exposure control: the shortest auto exposure over the head's sector
+            # (probed every 10°), so that the brightest surface anywhere does not clip.
+            probes = np.linspace(h.sector_deg[0], h.sector_deg[1], max(2, int(round((h.sector_deg[1] - h.sector_deg[0]) / 10.0)) + 1))
+            self._exposure = float(min(self._vs.auto_exposure_us(float(a)) for a in probes))
         self.description = (f"rendered frames of {device.name} ({water_type} water), {method} detector "
                             f"(h = {half_window_px} px), seed {seed}")
 
