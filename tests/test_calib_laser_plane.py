@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from ulscal.calib.detect import detect_corners
 from ulscal.calib.errors import CalibrationError
-from ulscal.calib.extrinsics import estimate_pose
+from ulscal.calib.station import rig_pose_from_image
 from ulscal.calib.laser_plane import (RigStop, calibrate_laser_plane, calibrate_laser_plane_stops, plane_in_frame,
                                       print_edge_rows, slide_axis_rig, stripe_points_on_plates)
 from ulscal.jigs.models import load_jig
@@ -21,12 +20,7 @@ def true_plane_cam(dev):
 
 
 def rig_pose(dev, rig, off):
-    X, Q = [], []
-    for tp in rig.targets:
-        d = detect_corners(off.image, tp.target, name=tp.name, size_check=False)
-        X.append(tp.corners_rig()[d.ids])
-        Q.append(d.corners_px)
-    return estimate_pose(np.vstack(X), np.vstack(Q), dev.camera)
+    return rig_pose_from_image(off.image, "laser_off", rig, dev.camera)
 
 
 @pytest.fixture(scope="module")

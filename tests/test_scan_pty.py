@@ -18,6 +18,7 @@ from ulscal.capture.rawfile import read_header, summarize
 from ulscal.capture.synthetic import true_calibration
 from ulscal.cli.main import main
 from ulscal.io.clouds import read_cloud
+from ulscal.sim.emulator import load_truth
 from ulscal.scanner.device import load_device
 
 DEV = load_device("uls100")
@@ -72,11 +73,8 @@ def test_170_degree_scan_over_a_pty_converts_onto_the_ground_truth(cal, tmp_path
     c = read_cloud(cloud)
     assert summary["convert"]["n_points"] == c["xyz"].shape[0] > 5000
     # the exact truth of every profile the emulator rendered (forward projection, no detector)
-    truth = {}
-    for i in range(steps["n_profiles"]):
-        st = steps["first_step"] + steps["direction"] * steps["step_size_steps"] * i
-        with np.load(truth_dir / f"step_{st}_{steps['direction']:+d}.npz") as z:
-            truth.update({(i, int(r)): p for r, p in zip(z["rows"], z["p_body"])})
+    truth = load_truth(truth_dir, steps)
+    assert len(list(truth_dir.glob("step_*.npz"))) == steps["n_profiles"]   # the truth of every profile
     keys = list(zip(c["frame"].astype(int), c["row_px"].astype(int)))
     have = np.array([k in truth for k in keys])
     assert have.mean() > 0.99                                         # detections sit on true stripe rows

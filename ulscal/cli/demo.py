@@ -223,19 +223,13 @@ def _cloud_stage(out: Path, device: str) -> dict:
     from ulscal.capture.rawfile import read_header
     from ulscal.cli.convert_cmd import convert_capture
     from ulscal.io.clouds import read_cloud
+    from ulscal.sim.emulator import load_truth
 
     print("stage 4/5: capture → metric cloud with the station's calibration, against the truth")
     capture, cloud = out / "capture.ulsraw", out / "cloud.ply"
     conv = convert_capture(capture, out / "calibration" / "cal.json", cloud, progress=False)
     c = read_cloud(cloud)
-    steps = read_header(capture).notes["scan_steps"]
-    truth = {}
-    for i in range(steps["n_profiles"]):
-        st = steps["first_step"] + steps["direction"] * steps["step_size_steps"] * i
-        f = out / "scan_truth" / f"step_{st}_{steps['direction']:+d}.npz"
-        if f.exists():
-            with np.load(f) as z:
-                truth.update({(i, int(r)): p for r, p in zip(z["rows"], z["p_body"])})
+    truth = load_truth(out / "scan_truth", read_header(capture).notes["scan_steps"])
     keys = list(zip(c["frame"].astype(int).tolist(), c["row_px"].astype(int).tolist()))
     have = np.array([k in truth for k in keys])
     err = np.linalg.norm(c["xyz"][have] - np.array([truth[k] for k, h in zip(keys, have) if h]), axis=1)

@@ -374,6 +374,24 @@ class RenderedSource(ProfileSource):
         return f.image
 
 
+def load_truth(truth_dir, scan_steps: dict) -> dict:
+    """The exact truth a `RenderedSource` wrote for a scan: ``{(profile index, row): p_body (3,)}``.
+
+    ``scan_steps`` is the capture header's ``notes["scan_steps"]`` (``first_step``,
+    ``direction``, ``step_size_steps``, ``n_profiles``): profile ``i`` is the frame at step
+    ``first_step + direction · step_size_steps · i``. Profiles without a truth file are skipped."""
+    truth_dir = Path(truth_dir)
+    truth: dict = {}
+    d = int(scan_steps["direction"])
+    for i in range(int(scan_steps["n_profiles"])):
+        st = int(scan_steps["first_step"]) + d * int(scan_steps["step_size_steps"]) * i
+        f = truth_dir / f"step_{st}_{d:+d}.npz"
+        if f.exists():
+            with np.load(f) as z:
+                truth.update({(i, int(r)): p for r, p in zip(z["rows"], z["p_body"])})
+    return truth
+
+
 class CachedSource(ProfileSource):
     """A source behind a bounded LRU cache of profiles (keyed by step, direction and parameters).
 
@@ -419,6 +437,27 @@ class CachedSource(ProfileSource):
 
 
 # =============================================================================== links
+def _send_within(write, waitable, data: bytes) -> tuple[int, bool]:
+    """Write ``data`` through a non-blocking ``write(memoryview) -> n``, waiting on ``waitable``
+    for at most ``_SEND_WAIT_S``: ``(bytes not sent, the link failed)``. What the link does not
+    take in time is lost, as on a line nobody reads."""
+    mv = memoryview(data)
+    end = time.monotonic() + _SEND_WAIT_S
+    while mv:
+        try:
+            mv = mv[write(mv):]
+            continue
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            return len(mv), True
+        left = end - time.monotonic()
+        if left <= 0:
+            break
+        select.select([], [waitable], [], left)
+    return len(mv), False
+
+
 class _Link:
     """A byte stream to the host (see `PtyLink`, `TcpLink`)."""
 
@@ -498,23 +537,10 @@ class PtyLink(_Link):
         if not self.host_present:
             self.dropped_unread += len(data)
             return
-        mv = memoryview(data)
-        end = time.monotonic() + _SEND_WAIT_S
-        while mv:
-            try:
-                n = os.write(self._master, mv)
-                mv = mv[n:]
-                continue
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError:
-                self.host_present = False
-                break
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-            select.select([], [self._master], [], left)
-        self.dropped_unread += len(mv)
+        unsent, failed = _send_within(lambda mv: os.write(self._master, mv), self._master, data)
+        if failed:
+            self.host_present = False
+        self.dropped_unread += unsent
 
     def close(self) -> None:
         try:
@@ -588,24 +614,11 @@ class TcpLink(_Link):
         if self._conn is None:
             self.dropped_unread += len(data)
             return
-        mv = memoryview(data)
-        end = time.monotonic() + _SEND_WAIT_S
-        while mv:
-            try:
-                n = self._conn.send(mv)
-                mv = mv[n:]
-                continue
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError:
-                self._conn.close()
-                self._conn = None
-                break
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-            select.select([], [self._conn], [], left)
-        self.dropped_unread += len(mv)
+        unsent, failed = _send_within(self._conn.send, self._conn, data)
+        if failed:
+            self._conn.close()
+            self._conn = None
+        self.dropped_unread += unsent
 
     def cut(self, until: float) -> None:
         if self._conn is not None:
