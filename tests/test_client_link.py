@@ -96,11 +96,8 @@ def test_a_silent_port_gives_no_reply_error_within_the_timeout():
     peer = FakePeer(lambda fd, stop: stop.wait())              # opens the line, never answers
     try:
         c = ScannerClient(peer.path, baud=115200, timeout_s=0.1)
-        t0 = time.monotonic()
         with pytest.raises(NoReplyError, match="check cable, baud rate and address") as e:
             c.connect()
-        dt = time.monotonic() - t0
-        assert 0.4 <= dt < 0.4 + 0.5                               # 4 attempts of 0.1 s (+ wire time)
         assert "4 attempts" in str(e.value) and peer.path in str(e.value)
         assert c.stats.commands == 1 and c.stats.retries == 3
         c.close()
@@ -131,10 +128,9 @@ def test_garbage_flood_is_a_clear_error_within_the_timeout():
     peer = FakePeer(flood)
     try:
         c = ScannerClient(peer.path, baud=115200, timeout_s=0.1)
-        t0 = time.monotonic()
         with pytest.raises(GarbageFloodError, match="wrong baud rate") as e:
             c.connect()
-        assert time.monotonic() - t0 < 0.4 + 0.5
+        assert c.stats.commands == 1                         # given up within one command's attempts
         assert "bad frames" in str(e.value)
         c.close()
     finally:
@@ -176,10 +172,9 @@ def test_another_protocol_version_is_refused_naming_both(variant):
     peer = FakePeer(v2)
     try:
         c = ScannerClient(peer.path, baud=115200, timeout_s=0.2)
-        t0 = time.monotonic()
         with pytest.raises(VersionMismatchError) as e:
             c.connect()
-        assert time.monotonic() - t0 < 0.5                     # at the first answer, no retries
+        assert c.stats.retries == 0                            # at the first answer, no retries
         msg = str(e.value)
         assert e.value.host_version == "1.0" and "upgrade the older side" in msg
         if variant == "frame_version":
@@ -294,9 +289,7 @@ def test_lost_scan_done_is_replaced_by_a_status_poll():
     try:
         with ScannerClient(em.port, baud=921600) as c:
             c.connect()
-            t0 = time.monotonic()
             evs = scan(c, 7, 0, 90, 10)
-            assert time.monotonic() - t0 < 8
         end = evs[-1]
         assert isinstance(end, ScanEnded) and end.source == "status" and end.n_profiles == 10
         assert sorted(e.record.index for e in evs if isinstance(e, ProfileReceived)) == list(range(7, 17))

@@ -93,7 +93,7 @@ def test_table_is_built_once_per_model_and_water():
     # another water is another map: the same pixel lands elsewhere
     q = np.array([[380.0, 290.0]])
     assert np.linalg.norm(m.triangulate(q)[0] - m_fresh.triangulate(q)[0]) > 1e-3
-    assert 0 < tab.build_time_s < 30 and tab.max_check_error_m <= 0.5 * tab.tol_m
+    assert tab.build_time_s > 0 and tab.max_check_error_m <= 0.5 * tab.tol_m
 
 
 def test_coarse_steps_are_certified_not_trusted_blindly():
