@@ -32,8 +32,9 @@ def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_
     Returns
     -------
     sigma_px : ndarray, shape (..., H)
-        σ_u for valid rows whose window holds ≥ 6 valid rows; the profile's median σ elsewhere
-        (0 on invalid rows).
+        σ_u for valid rows whose window holds ≥ 6 valid rows; the profile's median σ elsewhere,
+        or, for a profile with no full window of valid rows, the median over the batch's
+        profiles (the floor only if no profile of the batch has one); 0 on invalid rows.
     """
     u = np.asarray(u_px, dtype=float)
     ok = np.asarray(valid, dtype=bool)
@@ -75,6 +76,9 @@ def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_
     med = np.full(u.shape[0], floor_px)
     if has.any():
         med[has] = np.nanmedian(sig_good[has], axis=1)
+        # a profile without one full window (a short stripe: the fan grazing a sphere) takes the
+        # batch's median, not the floor, which would weight its rows ~10× too much in a fit
+        med[~has] = np.median(med[has])
     fill = np.maximum(med, floor_px)[:, None]
     out = np.where(ok, np.where(good, np.maximum(sig, floor_px), fill), 0.0)
     return out.reshape(*lead, H)
