@@ -20,7 +20,7 @@ from ulscal.scanner.device import load_device
 from ulscal.sim.scene import Scene
 
 META_KEYS = {"schema", "device_serial", "device_name", "calibration_checksum", "water", "software_version",
-             "created_utc", "source", "n_points", "n_profiles"}
+             "created_utc", "source", "n_points", "n_profiles", "blur_correction"}
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,10 @@ def test_capture_converts_onto_the_forward_projected_truth(scan, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConvertWarning)       # an intact, matching capture: no warning
         warnings.simplefilter("error", CaptureDamageWarning)
-        res = convert_capture(scan["path"], scan["cal_path"], out, chunk_profiles=4, progress=False)
+        # the profiles hold the exact projections of the fan's centre sheet, not blurred
+        # measurements: nothing to correct (tests/test_laser_blur.py checks the correction)
+        res = convert_capture(scan["path"], scan["cal_path"], out, chunk_profiles=4, progress=False,
+                              blur_correction=False)
     c = read_cloud(out)
     n_truth = sum(len(t["rows"]) for t in scan["truth"])
     assert res["n_points"] == c["xyz"].shape[0] == n_truth > 3000       # every stripe row triangulated
@@ -72,6 +75,7 @@ def test_capture_converts_onto_the_forward_projected_truth(scan, tmp_path):
     # the metadata sidecar, with exactly the keys the jig report reads
     meta = json.loads(cloud_meta_path(out).read_text())
     assert set(meta) == META_KEYS and meta == res["meta"]
+    assert meta["blur_correction"] is False                  # turned off for exact columns
     assert meta["schema"] == "ulscal.cloudmeta/1" and meta["device_serial"] == scan["dev"].serial_number
     assert meta["device_name"] == "uls100" and meta["calibration_checksum"] == scan["cal"].checksum
     assert meta["water"] == {"temperature_c": 12.0, "salinity_psu": 30.0, "n_water": pytest.approx(scan["n_water"],
@@ -190,6 +194,7 @@ def test_scan_folder_conversion_writes_the_sidecar_too(scan, tmp_path):
     meta = json.loads(cloud_meta_path(out).read_text())
     c = read_cloud(out)
     assert set(meta) == META_KEYS and meta["n_points"] == c["xyz"].shape[0] > 500
+    assert meta["blur_correction"] is True                   # the calibration has the lens data
     n_laser = sum(f["laser_on"] for f in json.loads((folder / "manifest.json").read_text())["frames"])
     assert meta["n_profiles"] == n_laser >= 2 and meta["device_serial"] == scan["dev"].serial_number
     assert meta["source"] == str(folder.resolve()) and meta["water"]["temperature_c"] == 12.0

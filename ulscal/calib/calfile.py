@@ -23,6 +23,9 @@ device its nominal design until a later stage calibrates it)::
                      window: PORT}
     camera_port     PORT = {source?, normal_head: unit 3-vector, distance_m ≥ 0,  optional
                      layers: [{thickness_m > 0, material: str}]}
+    optics          {source, pixel_pitch_um: [2] > 0, f_number > 0,               optional
+                     psf_sigma_px ≥ 0, focus_distance_m > 0} (the lens blur model of
+                     `ulscal.laser.blur`; without it no along-stripe blur correction)
     T_head_cam      {source, matrix: 4×4}                                        optional
     head            {source, axis_body: unit 3-vector, axis_point_body_m: [3],    optional
                      zero_offset_deg, T_body_head0: 4×4}
@@ -191,6 +194,9 @@ def device_sections(device) -> dict:
         "laser": {"source": src, "wavelength_nm": L.wavelength_nm, "fan_angle_air_deg": L.fan_angle_air_deg,
                   "T_head_laser": device.T_head_laser_design, "window": port(L.window, with_source=False)},
         "camera_port": port(device.camera_port),
+        "optics": {"source": src, "pixel_pitch_um": list(device.optics.pixel_pitch_um),
+                   "f_number": device.optics.f_number, "psf_sigma_px": device.optics.psf_sigma_px,
+                   "focus_distance_m": device.optics.focus_distance_m},
         "T_head_cam": {"source": src, "matrix": device.T_head_cam_design},
         "head": {"source": src, "axis_body": [0.0, 0.0, 1.0], "axis_point_body_m": [0.0, 0.0, 0.0],
                  "zero_offset_deg": 0.0, "T_body_head0": h.T_body_head0},
@@ -471,6 +477,9 @@ def validate_calibration(doc, *, require_checksum: bool = True) -> None:
                                            "fan_angle_air_deg": num(0, 180, lo_open=True), "T_head_laser": pose(),
                                            "window": port}),
         "camera_port": port,
+        "optics": lambda d, p: v.obj(d, p, {**src, "pixel_pitch_um": vec(2, elem=num(0, lo_open=True)),
+                                            "f_number": num(0, lo_open=True), "psf_sigma_px": num(0),
+                                            "focus_distance_m": num(0, lo_open=True)}),
         "T_head_cam": lambda d, p: v.obj(d, p, {**src, "matrix": pose()}),
         "head": lambda d, p: v.obj(d, p, {**src, "axis_body": vec(3, unit=True), "axis_point_body_m": vec(3),
                                           "zero_offset_deg": num(), "T_body_head0": pose()}),

@@ -30,6 +30,10 @@ INPUT is either
     every image row (centre of gravity over the laser-off background where the scan has laser-off
     frames, else over the black level); saturated rows are dropped.
 
+Stripe columns are corrected for the along-stripe lens blur (a slanted stripe fading along its
+course, as where the laser grazes a sphere, reads off its true course by up to 0.3 px) when the
+calibration has an 'optics' section; --no-blur-correction turns this off.
+
 Next to the cloud, <out>.meta.json records the device, calibration checksum, water (T, S,
 n_water), software version, time, source, number of points and profiles (the jig report reads it).
 Exit code 0: written; 2: refused or failed (nothing written)."""
@@ -53,6 +57,9 @@ def add_convert_parser(sub) -> None:
                         "(same device), with a warning, instead of refusing")
     p.add_argument("--chunk-profiles", type=_positive_int, default=256, metavar="N",
                    help="raw capture: profiles triangulated per chunk (default: %(default)s)")
+    p.add_argument("--no-blur-correction", action="store_true",
+                   help="do not correct the stripe columns for the along-stripe lens blur (ulscal.laser.blur; "
+                        "needs the calibration's 'optics' section), e.g. to compare with an uncorrected cloud")
     p.add_argument("--json", action="store_true", help="print the conversion summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_convert_cmd)
@@ -82,7 +89,8 @@ def run_convert_cmd(args) -> int:
         try:
             if src.is_dir():
                 n = convert_scan(src, args.cal, args.out, temperature_c=args.temperature_c,
-                                 salinity_psu=args.salinity_psu, progress=not args.no_progress)
+                                 salinity_psu=args.salinity_psu, blur_correction=not args.no_blur_correction,
+                                 progress=not args.no_progress)
                 summary = {"input": str(src), "output": str(args.out), "n_points": n}
             else:
                 from ulscal.capture.rawfile import is_capture_file
@@ -95,7 +103,8 @@ def run_convert_cmd(args) -> int:
                 summary = convert_capture(src, args.cal, args.out, temperature_c=args.temperature_c,
                                           salinity_psu=args.salinity_psu,
                                           allow_other_calibration=args.allow_other_calibration,
-                                          chunk_profiles=args.chunk_profiles, progress=not args.no_progress)
+                                          chunk_profiles=args.chunk_profiles,
+                                          blur_correction=not args.no_blur_correction, progress=not args.no_progress)
         except (UlscalError, OSError, json.JSONDecodeError, KeyError) as e:
             _print_warnings(caught)
             print(f"ulscal convert: error: {e}", file=sys.stderr)
@@ -133,7 +142,8 @@ def cloud_meta_path(out_path):
 
 
 def write_cloud_meta(out_path, *, device_serial: str, device_name, calibration_checksum, temperature_c: float,
-                     salinity_psu: float, n_water: float, source, n_points: int, n_profiles: int) -> dict:
+                     salinity_psu: float, n_water: float, source, n_points: int, n_profiles: int,
+                     blur_correction: bool | None = None) -> dict:
     """Write ``<out>.meta.json`` (atomically) next to a cloud and return the document.
 
     Schema ``ulscal.cloudmeta/1``::
@@ -148,6 +158,8 @@ def write_cloud_meta(out_path, *, device_serial: str, device_name, calibration_c
         source                str       absolute path of the input (capture file or scan folder)
         n_points              int
         n_profiles            int       profiles (laser frames) converted
+        blur_correction       bool|null whether the stripe columns were corrected for the
+                                        along-stripe blur (`ulscal.laser.blur`)
     """
     import datetime
     from pathlib import Path
@@ -168,6 +180,7 @@ def write_cloud_meta(out_path, *, device_serial: str, device_name, calibration_c
         "source": str(Path(source).resolve()),
         "n_points": int(n_points),
         "n_profiles": int(n_profiles),
+        "blur_correction": None if blur_correction is None else bool(blur_correction),
     }
     atomic_write_text(cloud_meta_path(out_path), json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return doc
@@ -186,7 +199,8 @@ def _check_out(out_path):
 
 def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | None = None,
                     salinity_psu: float | None = None, allow_other_calibration: bool = False,
-                    chunk_profiles: int = 256, compensate_backlash: bool = True, progress: bool = True) -> dict:
+                    chunk_profiles: int = 256, compensate_backlash: bool = True, blur_correction: bool = True,
+                    progress: bool = True) -> dict:
     """Convert a raw capture (``.ulsraw``) to a cloud file, in chunks of profiles.
 
     Memory stays flat while reading and triangulating (one chunk of profiles at a time); only
@@ -212,6 +226,9 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     chunk_profiles : int
         Profiles per `assemble_scan` call.
     compensate_backlash : bool
+    blur_correction : bool
+        Correct the stripe columns for the along-stripe blur (`ulscal.laser.blur`; needs the
+        calibration's ``optics``, else a `ConvertWarning` says it was not done).
     progress : bool
         tqdm progress bar (profiles, points/s) on stderr.
 
@@ -282,6 +299,10 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
                   header.salinity_psu if salinity_psu is None else salinity_psu)
     n_water = water.refractive_index(cal.to_dict()["laser"]["wavelength_nm"])
     model = ScannerModel.from_calibration(cal, n_water)
+    if model.blur is None and blur_correction:
+        note(f"{cal_path} has no 'optics' section (lens PSF, f-number, focus): the stripe columns are not corrected "
+             "for the along-stripe blur (ulscal.laser.blur), so points where the laser grazes a curved surface "
+             "read up to ≈ 0.3 px off (spheres ≈ 0.5 mm large in diameter on uls100)")
 
     parts = []                          # one dict of per-point arrays per chunk: the output cloud
     t_read = t_tri = 0.0
@@ -299,7 +320,7 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
             if chunk is None:
                 break
             cloud = assemble_scan(model, [rec.as_assembly_tuple() for rec in chunk],
-                                  compensate_backlash=compensate_backlash)
+                                  compensate_backlash=compensate_backlash, blur_correction=blur_correction)
             index = np.fromiter((rec.index for rec in chunk), dtype=np.int64, count=len(chunk))
             start = np.cumsum([0] + [rec.n_rows for rec in chunk[:-1]])
             flat = start[cloud.frame] + cloud.row_px.astype(np.int64)
@@ -331,7 +352,7 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     meta = write_cloud_meta(out, device_serial=header.serial_number, device_name=header.device_name or cal.device_name,
                             calibration_checksum=cal.checksum, temperature_c=water.temperature_c,
                             salinity_psu=water.salinity_psu, n_water=n_water, source=src, n_points=n_pts,
-                            n_profiles=n_prof)
+                            n_profiles=n_prof, blur_correction=blur_correction and model.blur is not None)
     t_write = time.perf_counter() - tw
     total = time.perf_counter() - t_start
     return {
@@ -346,7 +367,8 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     }
 
 
-def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_psu=None, progress=True) -> int:
+def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_psu=None, blur_correction=True,
+                 progress=True) -> int:
     """Convert a scan folder to a cloud file (and its ``<out>.meta.json``); returns the number
     of points."""
     from pathlib import Path
@@ -396,9 +418,9 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
         sat = 255 if img.dtype == np.uint8 else 65535
         p = detect_stripe(img, background, black_level_dn=black, method="cog", threshold_dn=max(8.0, 10.0 * noise),
                           saturation_dn=sat)
-        profiles.append((fr["step"], fr["direction"], p.u_px, p.valid & ~p.saturated))
+        profiles.append((fr["step"], fr["direction"], p.u_px, p.valid & ~p.saturated, None, p.peak_dn))
         peaks.append(p.peak_dn)
-    cloud = assemble_scan(model, profiles)
+    cloud = assemble_scan(model, profiles, blur_correction=blur_correction)
     rows = cloud.row_px.astype(int)
     intensity = np.array([peaks[f][r] for f, r in zip(cloud.frame, rows)]) if rows.size else np.zeros(0)
     write_cloud(out, {"xyz": cloud.p_body, "intensity": intensity, "range_m": cloud.range_m,
@@ -408,5 +430,6 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
     write_cloud_meta(out, device_serial=serial if serial is not None else cal.serial_number,
                      device_name=dev_name or cal.device_name, calibration_checksum=cal.checksum,
                      temperature_c=water.temperature_c, salinity_psu=water.salinity_psu, n_water=n_water,
-                     source=scan_dir, n_points=n, n_profiles=len(profiles))
+                     source=scan_dir, n_points=n, n_profiles=len(profiles),
+                     blur_correction=blur_correction and model.blur is not None)
     return n

@@ -35,7 +35,7 @@ META_SCHEMA = "ulscal.cloudmeta/1"
 MIN_POINTS = 1000
 UNKNOWN = "unknown"
 _META_KEYS = ("device_serial", "device_name", "calibration_checksum", "software_version", "created_utc",
-              "source", "n_points", "n_profiles")
+              "source", "n_points", "n_profiles", "blur_correction")
 
 
 @dataclass

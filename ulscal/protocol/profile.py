@@ -86,8 +86,10 @@ class ProfileRecord:
         return int(self.u_px.size)
 
     def as_assembly_tuple(self):
-        """``(step, direction, u_px, valid)`` for `ulscal.scanner.assemble.assemble_scan`."""
-        return (self.step, self.direction, self.u_px, self.valid)
+        """``(step, direction, u_px, valid, None, peak_dn)`` for
+        `ulscal.scanner.assemble.assemble_scan` (noise estimated there; the peak signal enables
+        the along-stripe blur correction)."""
+        return (self.step, self.direction, self.u_px, self.valid, None, self.peak_dn)
 
     def same_as(self, other: "ProfileRecord") -> bool:
         """Exact equality of every field (arrays element by element)."""

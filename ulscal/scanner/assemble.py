@@ -26,6 +26,11 @@ valid row ``v`` with column ``u``:
 3. per-point 1-σ: ``|∂p/∂u| σ_u`` with σ_u the stripe-centre noise (given, or estimated from the
    stripe's own smoothness by `ulscal.laser.noise.stripe_noise_px`).
 
+Before step 1, profiles that carry their rows' signal (peak DN) have their columns corrected for
+the along-stripe blur bias (`ulscal.laser.blur`: a slanted stripe whose brightness changes
+along it, or a curved one, is read off its true course by the lens blur), with the blur at each
+row's depth from a first triangulation; the correction's size joins σ_u.
+
 `ScannerModel` holds what this needs, built from a calibration file and the water conditions
 (`from_calibration`) or from a device profile's true values (`from_device`, for the virtual
 scanner's tests).
@@ -40,6 +45,7 @@ import numpy as np
 from ulscal.camera.refractive import RefractiveCamera
 from ulscal.errors import ShapeError
 from ulscal.geometry.transforms import invert, make_transform, R_from_rotvec
+from ulscal.laser.blur import LensBlur
 from ulscal.laser.fan import LaserFan
 from ulscal.optics.flatport import FlatPort, PortLayer
 from ulscal.optics.glass import get_material
@@ -62,6 +68,9 @@ class ScannerModel:
     T_head_cam : ndarray, shape (4, 4)
         Camera frame in the head frame.
     kinematics : HeadKinematics
+    blur : ulscal.laser.blur.LensBlur, optional
+        The camera's blur against depth in this water, for the along-stripe blur correction
+        (None: no correction; a calibration file without ``optics``).
 
     Notes
     -----
@@ -74,12 +83,17 @@ class ScannerModel:
     fan: LaserFan
     T_head_cam: np.ndarray
     kinematics: HeadKinematics
+    blur: LensBlur | None = None
 
     @classmethod
     def from_device(cls, device, n_water: float) -> "ScannerModel":
         """The true model of a (virtual) device in water of index ``n_water``."""
+        o = device.optics
+        blur = LensBlur.from_optics({"pixel_pitch_um": o.pixel_pitch_um, "f_number": o.f_number,
+                                     "psf_sigma_px": o.psf_sigma_px, "focus_distance_m": o.focus_distance_m},
+                                    device.camera.fx_px, device.camera.fy_px, n_water)
         return cls(device.refractive_camera(n_water), LaserFan(device.T_cam_laser, device.laser_window(n_water)),
-                   device.T_head_cam, HeadKinematics.from_head_spec(device.head))
+                   device.T_head_cam, HeadKinematics.from_head_spec(device.head), blur)
 
     @classmethod
     def from_calibration(cls, cal, n_water: float) -> "ScannerModel":
@@ -110,7 +124,8 @@ class ScannerModel:
         kin = HeadKinematics(st["step_deg"], h["zero_offset_deg"], st["backlash_arcmin"] / 60.0,
                              np.asarray(h["axis_body"], dtype=float), np.asarray(h["axis_point_body_m"], dtype=float),
                              np.asarray(h["T_body_head0"], dtype=float), tuple(st["sector_deg"]))
-        return cls(rc, fan, T_head_cam, kin)
+        blur = None if "optics" not in d else LensBlur.from_optics(d["optics"], cam.fx_px, cam.fy_px, n_water)
+        return cls(rc, fan, T_head_cam, kin, blur)
 
     def without_backlash(self) -> "ScannerModel":
         """The same model ignoring the gear backlash (for comparison); it shares the
@@ -201,34 +216,42 @@ class Cloud:
 
 
 def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = True,
-                  method: str = "table") -> Cloud:
+                  method: str = "table", blur_correction: bool = True) -> Cloud:
     """Turn stripe profiles into one body-frame cloud (see the module docstring).
 
     Parameters
     ----------
     model : ScannerModel
-    profiles : iterable of (step, direction, u_px, valid[, sigma_u_px])
+    profiles : iterable of (step, direction, u_px, valid[, sigma_u_px[, signal]])
         Per frame: step index, approach direction (±1), stripe columns per row (H,) and their
-        validity (H,) — e.g. `ulscal.laser.peaks.StripeProfile` fields — and optionally the
-        per-row stripe noise (H,) in px; else it is estimated from the stripe's own smoothness
-        (`ulscal.laser.noise.stripe_noise_px`).
+        validity (H,) — e.g. `ulscal.laser.peaks.StripeProfile` fields — optionally the per-row
+        stripe noise (H,) in px (None or absent: estimated from the stripe's own smoothness,
+        `ulscal.laser.noise.stripe_noise_px`) and the per-row stripe signal (H,), e.g. the peak
+        DN, which enables the along-stripe blur correction.
     compensate_backlash : bool
         Use the approach direction (True) or ignore the backlash (False).
     method : {"table", "exact"}
         Pixel → camera-frame point by the certified lookup table (default, exact to ≈ 1e-8 m,
         see `ulscal.scanner.triangulation`) or by the exact path alone.
+    blur_correction : bool
+        Correct the along-stripe blur bias of the stripe columns (`ulscal.laser.blur`) of
+        profiles that carry a signal, when the model has a lens-blur model; the correction
+        is also added to the row's noise (``σ_u² + Δu²``, what it leaves behind at grazing
+        incidence).
 
     Returns
     -------
     Cloud
         Points of valid rows whose ray crosses the fan, in profile order, rows ascending.
+        ``u_px`` holds the (corrected) columns that were triangulated.
 
     Raises
     ------
     ValueError
         For an unknown ``method`` or a direction other than ±1.
     ShapeError
-        If ``u_px``, ``valid`` (and ``sigma_u_px``) of a profile differ in shape or are not 1-D.
+        If ``u_px``, ``valid`` (``sigma_u_px``, ``signal``) of a profile differ in shape or
+        are not 1-D.
     """
     if method not in ("table", "exact"):
         raise ValueError(f"method must be 'table' or 'exact'; got {method!r}")
@@ -237,33 +260,34 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
 
     ks, steps, dirs, rows, us, sigs = [], [], [], [], [], []
     pending = []
+    with_signal = []                   # (index into ks, u_px, valid, signal) of profiles with a signal
     for k, prof in enumerate(profiles):
         step, direction, u_px, valid = prof[:4]
         u_px = np.asarray(u_px, dtype=float)
         valid = np.asarray(valid, dtype=bool)
         if u_px.ndim != 1 or valid.shape != u_px.shape:
             raise ShapeError(f"profile {k}: u_px and valid must be 1-D of one length; got {u_px.shape}, {valid.shape}")
-        if len(prof) > 4:
-            sig_u = np.asarray(prof[4], dtype=float)
-            if sig_u.shape != u_px.shape:
-                raise ShapeError(f"profile {k}: sigma_u_px must have shape {u_px.shape}; got {sig_u.shape}")
+        sig_u = None if len(prof) <= 4 or prof[4] is None else np.asarray(prof[4], dtype=float)
+        if sig_u is not None and sig_u.shape != u_px.shape:
+            raise ShapeError(f"profile {k}: sigma_u_px must have shape {u_px.shape}; got {sig_u.shape}")
+        signal = None if len(prof) <= 5 or prof[5] is None else np.asarray(prof[5], dtype=float)
+        if signal is not None and signal.shape != u_px.shape:
+            raise ShapeError(f"profile {k}: signal must have shape {u_px.shape}; got {signal.shape}")
         r = np.flatnonzero(valid)
         if r.size == 0:
             continue
-        if len(prof) <= 4:
+        if sig_u is None:
             # estimated below, all such profiles of one length in one batch
             pending.append((len(ks), u_px, valid))
-            sig_u = None
+        if signal is not None:
+            with_signal.append((len(ks), u_px, valid, signal))
         ks.append(k)
         steps.append(int(step))
         dirs.append(int(direction))
         rows.append(r)
         us.append(u_px[r])
         sigs.append(None if sig_u is None else sig_u[r])
-    by_len: dict = {}
-    for i, u_px, valid in pending:
-        by_len.setdefault(u_px.size, []).append((i, u_px, valid))
-    for group in by_len.values():
+    for group in _by_length(pending):
         est = stripe_noise_px(np.stack([g[1] for g in group]), np.stack([g[2] for g in group]))
         for (i, _, _), s_u in zip(group, est):
             sigs[i] = s_u[rows[i]]
@@ -271,16 +295,60 @@ def assemble_scan(model: ScannerModel, profiles, *, compensate_backlash: bool = 
         z = np.zeros(0)
         return Cloud(np.zeros((0, 3)), z.astype(int), z, z, z, z)
     counts = np.array([r.size for r in rows])
+    ends = np.cumsum(counts)
     row = np.concatenate(rows)
     u = np.concatenate(us)
+    sig_u = np.concatenate(sigs)
     p_cam, t, dp_du, ok = model.triangulate(np.column_stack([u, row.astype(float)]), method=method)
+    if blur_correction and model.blur is not None and with_signal:
+        shift = _blur_shift(model.blur, with_signal, rows, ends - counts, p_cam[:, 2], ok, u.size)
+        moved = shift != 0.0
+        if np.any(moved):
+            u = u - shift
+            sig_u = np.sqrt(sig_u**2 + shift**2)
+            p2, t2, d2, ok2 = model.triangulate(np.column_stack([u[moved], row[moved].astype(float)]), method=method)
+            p_cam[moved], t[moved], dp_du[moved], ok[moved] = p2, t2, d2, ok2
     # One rigid transform per profile: T_body_cam = T_body_head(step, direction) T_head_cam.
     T_body_cam = kin.T_body_head_at_step(np.array(steps), np.array(dirs)) @ model.T_head_cam
     p_body = np.empty_like(p_cam)
-    ends = np.cumsum(counts)
     for i, (a, b) in enumerate(zip(ends - counts, ends)):
         T = T_body_cam[i]
         p_body[a:b] = p_cam[a:b] @ T[:3, :3].T + T[:3, 3]
     frame = np.repeat(np.array(ks), counts)
-    sigma = np.linalg.norm(dp_du, axis=1) * np.concatenate(sigs)
+    sigma = np.linalg.norm(dp_du, axis=1) * sig_u
     return Cloud(p_body[ok], frame[ok], row[ok].astype(float), u[ok], t[ok], sigma[ok])
+
+
+def _by_length(items, max_batch: int = 256):
+    """Batches of ``(i, u_px, …)`` items whose arrays have one length (≤ ``max_batch`` each)."""
+    by_len: dict = {}
+    for it in items:
+        by_len.setdefault(it[1].size, []).append(it)
+    for group in by_len.values():
+        for a in range(0, len(group), max_batch):
+            yield group[a:a + max_batch]
+
+
+def _blur_shift(blur, with_signal, rows, starts, z_cam, ok, n):
+    """Along-stripe blur shift (px) of every triangulated row (0 for profiles without a
+    signal), from each row's first-pass depth."""
+    from ulscal.laser.blur import along_stripe_shift_px
+
+    shift = np.zeros(n)
+    for group in _by_length(with_signal):
+        U = np.stack([g[1] for g in group])
+        S = np.stack([g[3] for g in group])
+        V = np.zeros(U.shape, dtype=bool)
+        Z = np.full(U.shape, np.nan)
+        for j, (i, _, _, _) in enumerate(group):
+            a = starts[i]
+            sel = slice(a, a + rows[i].size)
+            V[j, rows[i]] = ok[sel]
+            Z[j, rows[i]] = np.where(ok[sel], z_cam[sel], np.nan)
+        z_fill = np.nanmedian(Z) if np.any(V) else 1.0
+        sig = blur.sigma_px(np.where(V, Z, z_fill))
+        d = along_stripe_shift_px(U, S, V, sig, width_px=sig)
+        for j, (i, _, _, _) in enumerate(group):
+            a = starts[i]
+            shift[a:a + rows[i].size] = d[j, rows[i]]
+    return shift
