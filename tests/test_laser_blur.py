@@ -168,3 +168,17 @@ def test_calibration_file_carries_the_optics(sphere_frames):
     doc["checksum"] = {"algorithm": "sha256", "value": canonical_checksum(doc)}
     assert ScannerModel.from_calibration(Calibration(doc), vs.n_water).blur is None
 
+
+def test_stripe_end_points_mark_the_ends_of_each_run():
+    from ulscal.metrology.features import stripe_end_points
+
+    # frame 0: rows 10..14 on one surface, then a 20 mm step at row 15..16; frame 1: rows 3, 5
+    frame = np.array([0, 0, 0, 0, 0, 0, 0, 1, 1])
+    row = np.array([10, 11, 12, 13, 14, 15, 16, 3, 5])
+    p = np.zeros((9, 3))
+    p[:, 0] = row * 1e-3
+    p[5:7, 2] = 0.02
+    order = np.random.default_rng(0).permutation(9)          # any order in, same answer out
+    end = stripe_end_points(frame[order], row[order], p[order])
+    expect = np.array([True, False, False, False, True, True, True, True, True])
+    assert np.array_equal(end, expect[order])

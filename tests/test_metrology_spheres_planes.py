@@ -140,3 +140,26 @@ def test_gross_outliers_do_not_move_the_spheres():
     for name in ("PS", "SD"):
         f = res[name]
         assert f.measured is not None and abs(f.deviation) <= 3.5 * f.u_std + 0.05, (name, f.deviation, f.u_std)
+
+
+def test_stripe_end_rows_are_left_out_of_the_sphere_fits():
+    """The rows at the ends of each stripe segment pulled 6 mm toward the scanner (what the
+    blurred tail past a sphere's limb reads on rendered frames): with the image rows known,
+    the fit leaves them out and PS stays on the truth; without, it reads large."""
+    scan = simulate_jig_scan(_jig(), seed=2, step_deg=0.2, sector_deg=(5.0, 35.0))
+    T, c = scan.T_jig_body, scan.cloud
+    from ulscal.metrology.features import stripe_end_points
+
+    xyz = c["xyz"].copy()
+    end = stripe_end_points(c["frame"], c["row_px"], xyz)
+    ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    xyz[end] -= 0.006 * ray[end]
+    p_jig = apply_points(T, xyz)
+    args = (p_jig, c["sigma_m"], c["frame"], T[:3, 3], _jig())
+    with_rows = MeasurementContext(*args, axis_jig=T[:3, 2], row_px=c["row_px"])
+    without = MeasurementContext(*args, axis_jig=T[:3, 2])
+    ps = {f.name: f for f in measure_features(with_rows, ["PS"])}["PS"]
+    ps0 = {f.name: f for f in measure_features(without, ["PS"])}["PS"]
+    assert ps.details["n_stripe_end_points_left_out"] > 20 and ps0.details["n_stripe_end_points_left_out"] == 0
+    assert abs(ps.deviation) <= 3 * ps.u_std
+    assert ps0.deviation > ps.deviation + 3 * ps.u_std

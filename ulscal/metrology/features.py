@@ -73,6 +73,8 @@ __all__ = ["FeatureResult", "MeasurementContext", "measure_features", "EXCLUDE_M
 
 #: Points closer than this to the surface of an excluded object are left out of a sphere fit.
 EXCLUDE_MARGIN_M = 0.004
+#: Largest step between the points of adjacent rows within one stripe segment (m).
+STRIPE_JUMP_M = 0.005
 #: Fewest points for a sphere measurement (VDI/VDE 2634-2 asks for a well-covered cap).
 _MIN_SPHERE_POINTS = 100
 _K = 2.0
@@ -189,6 +191,9 @@ class MeasurementContext:
         1-σ rotation uncertainty of the registration (for angles measured in the jig frame).
     axis_jig : ndarray, shape (3,)
         The scanner's motor axis (body z) in the jig frame.
+    row_px : ndarray, shape (N,), or None
+        Image row of every point; with ``frame`` it marks the stripe-segment ends
+        (``stripe_end``, `stripe_end_points`), which the sphere fits leave out.
     """
 
     p_jig: np.ndarray
@@ -198,8 +203,10 @@ class MeasurementContext:
     jig: object
     rot_sigma_rad: float = 0.0
     axis_jig: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    row_px: np.ndarray | None = None
     d_jig: np.ndarray | None = None
     fan_planes: object = None
+    stripe_end: np.ndarray | None = None
     _local: dict = field(default_factory=dict)
     _bosses: dict = field(default_factory=dict)
     _spheres: dict = field(default_factory=dict)
@@ -209,6 +216,8 @@ class MeasurementContext:
         if self.frame is not None:
             self.fan_planes = profile_fan_planes(self.p_jig, self.frame, origin=self.origin_jig, axis=self.axis_jig)
         self.d_jig = profile_ray_directions(self.p_jig, self.frame, self.origin_jig, self.fan_planes)
+        if self.frame is not None and self.row_px is not None:
+            self.stripe_end = stripe_end_points(self.frame, self.row_px, self.p_jig)
 
     def local_directions(self, idx) -> np.ndarray:
         """Ray directions of the points ``idx`` with the profiles' fan planes fitted to those
@@ -375,8 +384,10 @@ def _sphere(ctx: MeasurementContext, name: str, dfn: dict):
     excl = _excluded_objects(jig, dfn)
     # 1. locate: robust fit to the points near the registered sphere
     r0 = np.linalg.norm(ctx.p_jig - c_nom, axis=1)
-    near = np.flatnonzero(r0 < R_nom + 0.03)
-    details = {"object": name, "nominal_centre_jig_m": c_nom.tolist(), "nominal_radius_mm": R_nom * 1e3}
+    near_all = r0 < R_nom + 0.03
+    near = np.flatnonzero(near_all if ctx.stripe_end is None else near_all & ~ctx.stripe_end)
+    details = {"object": name, "nominal_centre_jig_m": c_nom.tolist(), "nominal_radius_mm": R_nom * 1e3,
+               "n_stripe_end_points_left_out": 0 if ctx.stripe_end is None else int(np.sum(near_all & ctx.stripe_end))}
     if near.size < 30:
         out = (None, {**details, "message": f"only {near.size} scan points within 30 mm of the sphere"})
         ctx._spheres[key] = out
@@ -425,6 +436,45 @@ def _sphere(ctx: MeasurementContext, name: str, dfn: dict):
     out = (fit, details)
     ctx._spheres[key] = out
     return out
+
+
+def stripe_end_points(frame, row_px, p, *, jump_m: float = STRIPE_JUMP_M) -> np.ndarray:
+    """Points at an end of their stripe segment: the first or last row of a run of adjacent
+    rows of one profile whose points lie within ``jump_m`` of each other.
+
+    Such a row holds part of its neighbours' light, blurred past the stripe's end (where the
+    laser leaves a sphere's limb, or a surface ends), and reads several mm off the surface;
+    no along-stripe blur correction (`ulscal.laser.blur`) can place it, so the sphere fits
+    leave these rows out (on the uls100 demo's probing sphere ≈ 4 % of its points, and PS
+    moves from +0.56 to +0.03 mm over 10 seeds: ``benchmarks/sphere_rendered.py``).
+
+    Parameters
+    ----------
+    frame : ndarray of int, shape (N,)
+        Profile index of every point.
+    row_px : ndarray, shape (N,)
+        Image row of every point (integral values).
+    p : ndarray, shape (N, 3)
+        The points (any frame, m).
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
+    """
+    frame = np.asarray(frame).astype(np.int64)
+    row = np.rint(np.asarray(row_px, dtype=float)).astype(np.int64)
+    p = np.asarray(p, dtype=float)
+    n = frame.size
+    end = np.ones(n, dtype=bool)
+    if n < 2:
+        return end
+    order = np.lexsort((row, frame))
+    f, r, q = frame[order], row[order], p[order]
+    link = (f[1:] == f[:-1]) & (r[1:] == r[:-1] + 1) & (np.linalg.norm(q[1:] - q[:-1], axis=1) <= jump_m)
+    has_prev = np.r_[False, link]
+    has_next = np.r_[link, False]
+    end[order] = ~(has_prev & has_next)
+    return end
 
 
 def _median_sigma(ctx, idx) -> float:

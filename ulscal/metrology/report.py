@@ -70,7 +70,7 @@ def build_report(scan, jig, *, coarse: str = "auto", seed: int = 0, T_init=None,
     say("measuring the features")
     ctx = MeasurementContext(p_jig, scan.attr("sigma_m"), scan.attr("frame"), origin, jig,
                              rot_sigma_rad=float(np.radians(reg.sigma_rotation_deg)),
-                             axis_jig=reg.T_jig_body[:3, 2])
+                             axis_jig=reg.T_jig_body[:3, 2], row_px=scan.attr("row_px"))
     feats = measure_features(ctx)
     say("signed deviation from the model")
     dev = signed_deviation(p_jig, jig, origin_jig=origin, range_m=scan.attr("range_m"),
@@ -81,6 +81,9 @@ def build_report(scan, jig, *, coarse: str = "auto", seed: int = 0, T_init=None,
     if "frame" not in scan.attributes:
         notes.append("the cloud has no 'frame' (profile) attribute: edges are located from the observed samples only "
                      "and ray directions run from the scanner origin (less accurate boss centres)")
+    if "frame" in scan.attributes and "row_px" not in scan.attributes:
+        notes.append("the cloud has no 'row_px' (image row) attribute: the sphere fits keep the stripe-segment end "
+                     "rows, which read mm off a sphere's limb (PS reads large)")
     if "sigma_m" not in scan.attributes:
         notes.append("the cloud has no 'sigma_m' attribute: point weights and noise scales come from the fit residuals")
     if reg.fitness < 0.95:
