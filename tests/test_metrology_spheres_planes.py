@@ -163,3 +163,29 @@ def test_stripe_end_rows_are_left_out_of_the_sphere_fits():
     assert ps.details["n_stripe_end_points_left_out"] > 20 and ps0.details["n_stripe_end_points_left_out"] == 0
     assert abs(ps.deviation) <= 3 * ps.u_std
     assert ps0.deviation > ps.deviation + 3 * ps.u_std
+
+
+def test_range_statistic_takes_only_the_real_heterogeneity_of_the_scales():
+    """Per-point σ estimates carry estimation noise: at face value it passes for heterogeneity
+    and predicts too wide a range; fitted to the residuals, the prediction holds — and real
+    heterogeneity (σ varying ×3 over the points) is still kept."""
+    rng = np.random.default_rng(7)
+    n = 20000
+    vals, face, fitted = [], [], []
+    for _ in range(6):
+        r = rng.normal(0, 1e-3, n)                                   # homogeneous noise …
+        noisy_scales = 1e-3 * rng.lognormal(0.0, 0.35, n)            # … with noisy estimates of it
+        v, sig, no = range_statistic(r, fraction=0.003, scales=noisy_scales)
+        sc_face = noisy_scales * np.sqrt(np.mean(r**2) / np.mean(noisy_scales**2))
+        sims = rng.normal(0, 1, (100, n)) * sc_face
+        k = int(0.003 * n)
+        face.append(np.mean([np.ptp(np.sort(x)[k // 2: n - k // 2]) for x in sims]))
+        vals.append(v)
+        fitted.append((v - no) / sig)
+    assert np.mean(face) > np.mean(vals) + 0.5e-3                 # face value: too wide
+    assert np.sqrt(np.mean(np.square(fitted))) < 2.0               # fitted: agrees
+    s_true = 1e-3 * np.linspace(0.5, 1.5, n)
+    r = rng.normal(0, 1, n) * s_true
+    v, sig, no = range_statistic(r, fraction=0.003, scales=s_true)
+    v0, sig0, no0 = range_statistic(r, fraction=0.003)
+    assert abs(v - no) < 3 * sig and abs(no - no0) > 3 * sig        # real heterogeneity kept

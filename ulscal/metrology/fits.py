@@ -287,6 +287,22 @@ def trim_largest(r, fraction: float) -> np.ndarray:
     return keep
 
 
+def _fitted_scales(r_kept, scales, keep) -> np.ndarray:
+    """``c s^α`` (all N points) with ``c``, ``α ∈ {0, 0.05, …, 1}`` maximising the Gaussian
+    likelihood of the residuals ``r_kept`` of the points ``keep`` (``c`` in closed form for
+    each ``α``)."""
+    s = np.maximum(scales, 1e-30)
+    ls = np.log(s[keep])
+    best = None
+    for a in np.linspace(0.0, 1.0, 21):
+        c2 = float(np.mean(r_kept**2 * np.exp(-2.0 * a * ls)))
+        ll = -a * float(np.sum(ls)) - 0.5 * r_kept.size * np.log(max(c2, 1e-300))
+        if best is None or ll > best[0]:
+            best = (ll, a, c2)
+    _, a, c2 = best
+    return np.sqrt(c2) * s**a
+
+
 def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
                     rng=0) -> tuple[float, float, float]:
     """Range (max − min) of residuals after trimming, with its sampling uncertainty.
@@ -303,8 +319,12 @@ def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
         Fraction of the largest ``|r|`` discarded before taking the range.
     scales : array_like, shape (N,), optional
         Per-residual 1-σ (m), e.g. ``σ_i cos i_i`` for noise ``σ_i`` along rays meeting the
-        surface at incidence ``i_i``; they are rescaled so that their RMS matches the
-        residuals'. Default: one scale, the residuals' robust (MAD) scale.
+        surface at incidence ``i_i``. Used as ``c s_i^α`` with ``c`` and ``α ∈ [0, 1]`` fitted
+        to the kept residuals by maximum likelihood: per-point σ estimates carry their own
+        estimation noise, which taken at face value passes for heterogeneity of the noise and
+        predicts too wide a range (on the demo's flat plate 8.88 ± 0.09 mm for a measured
+        8.50; with the fitted scales 8.62 ± 0.08). Gross outliers (beyond 6 robust σ) are left
+        out of that fit. Default: one scale, the residuals' robust (MAD) scale.
 
     Returns
     -------
@@ -322,8 +342,9 @@ def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
     if scales is None:
         sc = np.full(r.size, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
     else:
-        sc = np.asarray(scales, dtype=float)
-        sc = sc * float(np.sqrt(np.mean(r[keep] ** 2) / max(np.mean(sc[keep] ** 2), 1e-30)))
+        # fitted on all but gross outliers (the trimmed set would lose the high-σ points' tails)
+        core = np.abs(r - np.median(r)) <= 6.0 * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        sc = _fitted_scales(r[core], np.asarray(scales, dtype=float), core)
     g = np.random.default_rng(rng)
     sims = g.normal(0.0, 1.0, (n_boot, r.size)) * sc[None, :]
     k = int(np.floor(fraction * r.size))
