@@ -182,3 +182,16 @@ def test_stripe_end_points_mark_the_ends_of_each_run():
     end = stripe_end_points(frame[order], row[order], p[order])
     expect = np.array([True, False, False, False, True, True, True, True, True])
     assert np.array_equal(end, expect[order])
+
+
+def test_batch_shift_equals_one_profile_at_a_time():
+    """Chunked conversion must be bit-identical to unchunked: a row's shift must not depend
+    on the other profiles of its batch."""
+    rng = np.random.default_rng(5)
+    u = 300 + np.cumsum(rng.normal(0, 0.05, (12, 200)), axis=1)
+    ok = rng.random((12, 200)) > 0.05
+    ok[:, 80:86] = False
+    I = rng.uniform(10, 200, (12, 200))
+    d = along_stripe_shift_px(u, I, ok, 1.1, width_px=1.1)
+    one = np.array([along_stripe_shift_px(u[i], I[i], ok[i], 1.1, width_px=1.1) for i in range(12)])
+    assert np.array_equal(d, one) and np.any(d != 0)

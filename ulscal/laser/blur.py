@@ -87,35 +87,56 @@ def _neighbours(x, labels, k: int, fill):
 
 
 def _local_slope_curvature(u, labels, half_window: int, min_quad: int = 5):
-    """Slope ``du/dv`` and curvature ``d²u/dv²`` of a weighted quadratic fit over the rows of
-    the same segment within ``±half_window``; (F, H) each, 0 where the fit is not possible."""
+    """Slope ``du/dv`` and curvature ``d²u/dv²`` of a least-squares quadratic over the rows of
+    the same segment within ``±half_window``; (F, H) each, 0 where the fit is not possible.
+
+    Rows whose whole window lies in their segment (most) take the fixed Savitzky–Golay
+    weights; only the others (segment ends, short segments) are solved one by one."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
     F, H = u.shape
-    S = np.zeros((F, H, 5))            # Σ t^k, k = 0..4
-    T = np.zeros((F, H, 3))            # Σ u t^k, k = 0..2
-    for t in range(-half_window, half_window + 1):
-        ut, m = _neighbours(u, labels, t, 0.0)
-        w = m.astype(float)
-        for k in range(5):
-            S[..., k] += w * float(t) ** k
-        for k in range(3):
-            T[..., k] += w * ut * float(t) ** k
-    n = S[..., 0]
-    A = np.stack([S[..., 0:3], S[..., 1:4], S[..., 2:5]], axis=-2)       # (F, H, 3, 3)
-    quad = n >= min_quad
-    det = np.linalg.det(A)
-    quad &= np.abs(det) > 1e-9 * np.maximum(1.0, np.abs(A).max(axis=(-1, -2))) ** 3
+    h = int(half_window)
+    n = 2 * h + 1
+    t = np.arange(-h, h + 1, dtype=float)
+    lab_p = np.pad(labels, ((0, 0), (h, h)))
+    u_p = np.pad(np.where(labels > 0, u, 0.0), ((0, 0), (h, h)))
+    L = sliding_window_view(lab_p, n, axis=1)                 # (F, H, n) views, no copies
+    U = sliding_window_view(u_p, n, axis=1)
     slope = np.zeros((F, H))
     curv = np.zeros((F, H))
-    if np.any(quad):
-        sol = np.linalg.solve(A[quad], T[quad][..., None])[..., 0]
-        slope[quad] = sol[:, 1]
-        curv[quad] = 2.0 * sol[:, 2]
-    # fewer rows: a straight line
-    lin = (n >= 3) & ~quad
-    if np.any(lin):
-        den = S[..., 0] * S[..., 2] - S[..., 1] ** 2
-        ok = lin & (np.abs(den) > 1e-12)
-        slope[ok] = (S[..., 0][ok] * T[..., 1][ok] - S[..., 1][ok] * T[..., 0][ok]) / den[ok]
+    full = (labels > 0) & (L[..., 0] == labels) & (L[..., -1] == labels)   # segments are runs
+    if np.any(full) and n >= 3:
+        A = np.column_stack([np.ones(n), t, t * t])
+        W = np.linalg.solve(A.T @ A, A.T)                     # (3, n) Savitzky–Golay weights
+        # element-wise sums in a fixed order (not a BLAS product): a row's result must not
+        # depend on how many profiles share the batch (chunked conversion is bit-identical)
+        Uf = U[full]
+        s1 = np.zeros(Uf.shape[0])
+        s2 = np.zeros(Uf.shape[0])
+        for k in range(n):
+            s1 += W[1, k] * Uf[:, k]
+            s2 += W[2, k] * Uf[:, k]
+        slope[full], curv[full] = s1, 2.0 * s2
+    part = (labels > 0) & ~full
+    if np.any(part):
+        m = (L[part] == labels[part][:, None]).astype(float)  # (P, n) rows of the same segment
+        y = U[part]
+        S = np.stack([(m * t**k).sum(axis=1) for k in range(5)], axis=1)      # (P, 5)
+        T = np.stack([(m * y * t**k).sum(axis=1) for k in range(3)], axis=1)
+        cnt = S[:, 0]
+        A3 = np.stack([S[:, 0:3], S[:, 1:4], S[:, 2:5]], axis=1)  # (P, 3, 3)
+        det = np.linalg.det(A3)
+        quad = (cnt >= min_quad) & (np.abs(det) > 1e-9 * np.maximum(1.0, np.abs(A3).max(axis=(1, 2))) ** 3)
+        sl = np.zeros(cnt.size)
+        cv = np.zeros(cnt.size)
+        if np.any(quad):
+            sol = np.linalg.solve(A3[quad], T[quad][..., None])[..., 0]
+            sl[quad], cv[quad] = sol[:, 1], 2.0 * sol[:, 2]
+        # fewer rows: a straight line
+        den = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+        lin = (cnt >= 3) & ~quad & (np.abs(den) > 1e-12)
+        sl[lin] = (S[lin, 0] * T[lin, 1] - S[lin, 1] * T[lin, 0]) / den[lin]
+        slope[part], curv[part] = sl, cv
     return slope, curv
 
 
