@@ -68,22 +68,16 @@ def stripe_segments(u_px, valid, *, jump_px: float = 2.0) -> np.ndarray:
     return np.where(ok, np.cumsum(start, axis=1), 0)
 
 
-def _neighbours(x, labels, k: int, fill):
-    """``x`` shifted by ``k`` rows (row v gets row v + k) and whether that row is in v's segment."""
-    F, H = x.shape
-    out = np.full((F, H), fill, dtype=x.dtype)
-    same = np.zeros((F, H), dtype=bool)
-    if abs(k) >= H:
-        return out, same
+def _segment_neighbour(x, labels, k: int):
+    """``x`` of row ``v + k`` (``k = ±1``) where that row is in the segment of row ``v``, else 0."""
+    out = np.zeros_like(x)
     if k > 0:
-        out[:, :-k], lab = x[:, k:], labels[:, k:]
-        same[:, :-k] = (lab == labels[:, :-k]) & (labels[:, :-k] > 0)
-    elif k < 0:
-        out[:, -k:], lab = x[:, :k], labels[:, :k]
-        same[:, -k:] = (lab == labels[:, -k:]) & (labels[:, -k:] > 0)
+        same = (labels[:, 1:] == labels[:, :-1]) & (labels[:, :-1] > 0)
+        out[:, :-1] = np.where(same, x[:, 1:], 0.0)
     else:
-        out, same = x.copy(), labels > 0
-    return out, same
+        same = (labels[:, :-1] == labels[:, 1:]) & (labels[:, 1:] > 0)
+        out[:, 1:] = np.where(same, x[:, :-1], 0.0)
+    return out
 
 
 def _local_slope_curvature(u, labels, half_window: int, min_quad: int = 5):
@@ -167,7 +161,6 @@ def along_stripe_shift_px(u_px, signal, valid, sigma_px, *, half_window: int = 6
         ``exp(−δ²/2w²)``, which would pass for a brightness change along the stripe; the
         signal is divided by it. None: the signal is used as given (e.g. a row sum).
 
-
     Returns
     -------
     shift_px : ndarray, shape like ``u_px``
@@ -189,9 +182,7 @@ def along_stripe_shift_px(u_px, signal, valid, sigma_px, *, half_window: int = 6
         I = I * np.exp(np.minimum(0.5 * (delta / w) ** 2, 2.0))
     sig2 = np.broadcast_to(np.asarray(sigma_px, dtype=float) ** 2, u.shape)
     labels = stripe_segments(u, ok, jump_px=jump_px)
-    Ip, mp = _neighbours(I, labels, 1, 0.0)
-    Im, mm = _neighbours(I, labels, -1, 0.0)
-    Ip, Im = np.where(mp, Ip, 0.0), np.where(mm, Im, 0.0)
+    Ip, Im = _segment_neighbour(I, labels, 1), _segment_neighbour(I, labels, -1)
     # beyond the image's first and last rows nothing is known: no gradient there (not "dark")
     Ip[:, -1], Im[:, 0] = I[:, -1], I[:, 0]
     I0 = np.where(ok, I, 1.0)

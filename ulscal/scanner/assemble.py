@@ -88,10 +88,7 @@ class ScannerModel:
     @classmethod
     def from_device(cls, device, n_water: float) -> "ScannerModel":
         """The true model of a (virtual) device in water of index ``n_water``."""
-        o = device.optics
-        blur = LensBlur.from_optics({"pixel_pitch_um": o.pixel_pitch_um, "f_number": o.f_number,
-                                     "psf_sigma_px": o.psf_sigma_px, "focus_distance_m": o.focus_distance_m},
-                                    device.camera.fx_px, device.camera.fy_px, n_water)
+        blur = LensBlur.from_optics(device.optics.to_dict(), device.camera.fx_px, device.camera.fy_px, n_water)
         return cls(device.refractive_camera(n_water), LaserFan(device.T_cam_laser, device.laser_window(n_water)),
                    device.T_head_cam, HeadKinematics.from_head_spec(device.head), blur)
 

@@ -88,6 +88,11 @@ class OpticsSpec:
     psf_sigma_px: float
     focus_distance_m: float
 
+    def to_dict(self) -> dict:
+        """The calibration file's ``optics`` section (without its ``source``)."""
+        return {"pixel_pitch_um": list(self.pixel_pitch_um), "f_number": self.f_number,
+                "psf_sigma_px": self.psf_sigma_px, "focus_distance_m": self.focus_distance_m}
+
 
 @dataclass(frozen=True)
 class PortSpec:
