@@ -55,6 +55,34 @@ class RobustPlane:
         return self.fit.residuals(p)
 
 
+def robust_sigma(x) -> float:
+    """1.4826 × the median absolute deviation from the median: the standard deviation of
+    Gaussian data, robust to outliers."""
+    x = np.asarray(x, dtype=float)
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
+def _k_sigma_rejection(p, fit, k_sigma: float, max_iter: int, min_points: int, *, centred: bool):
+    """Fit, drop the points beyond ``k_sigma`` robust σ of the residuals (measured from their
+    median if ``centred``, else from 0), refit; until nothing changes, too few points would be
+    left, or ``max_iter`` rounds. Returns ``(failure or None, kept mask, last robust σ)``."""
+    n = p.shape[0]
+    mask = np.ones(n, dtype=bool)
+    sig = 0.0
+    for _ in range(max_iter):
+        f = fit(p[mask])
+        if not f:
+            return f, mask, sig
+        r = f.residuals(p)
+        med = float(np.median(r[mask])) if centred else 0.0
+        sig = max(robust_sigma(r[mask]), 1e-9)
+        new = np.abs(r - med) <= k_sigma * sig if np.isfinite(k_sigma) else np.ones(n, dtype=bool)
+        if new.sum() < min_points or np.array_equal(new, mask):
+            break
+        mask = new
+    return None, mask, sig
+
+
 def robust_plane(p, *, k_sigma: float = 3.0, max_iter: int = 8, min_points: int = 10,
                  toward=None) -> RobustPlane | FitFailure:
     """Least-squares plane with iterated ``k_sigma`` rejection (scale: MAD of the residuals).
@@ -80,24 +108,9 @@ def robust_plane(p, *, k_sigma: float = 3.0, max_iter: int = 8, min_points: int 
     n = p.shape[0]
     if n < min_points:
         return FitFailure(f"plane fit needs at least {min_points} points; got {n}", n_points=n)
-    mask = np.ones(n, dtype=bool)
-    fit = None
-    sig = 0.0
-    for _ in range(max_iter):
-        f = fit_plane(p[mask])
-        if not f:
-            return f
-        fit = f
-        r = f.residuals(p)
-        med = np.median(r[mask])
-        sig = 1.4826 * float(np.median(np.abs(r[mask] - med)))
-        sig = max(sig, 1e-9)
-        new = np.abs(r - med) <= k_sigma * sig
-        if new.sum() < min_points:
-            break
-        if np.array_equal(new, mask):
-            break
-        mask = new
+    failed, mask, sig = _k_sigma_rejection(p, fit_plane, k_sigma, max_iter, min_points, centred=True)
+    if failed is not None:
+        return failed
     if mask.sum() < min_points:
         return FitFailure(f"plane fit: only {int(mask.sum())} points survive the {k_sigma}-σ rejection", n_points=n)
     fit = fit_plane(p[mask])
@@ -183,18 +196,9 @@ def sphere_with_covariance(p, *, k_sigma: float = 3.0, max_iter: int = 6,
     n = p.shape[0]
     if n < min_points:
         return FitFailure(f"sphere fit needs at least {min_points} points; got {n}", n_points=n)
-    mask = np.ones(n, dtype=bool)
-    f = None
-    for _ in range(max_iter):
-        f = fit_sphere(p[mask])
-        if not f:
-            return f
-        r = f.residuals(p)
-        sig = max(1.4826 * float(np.median(np.abs(r[mask] - np.median(r[mask])))), 1e-9)
-        new = np.abs(r) <= k_sigma * sig if np.isfinite(k_sigma) else np.ones(n, dtype=bool)
-        if new.sum() < min_points or np.array_equal(new, mask):
-            break
-        mask = new
+    failed, mask, _ = _k_sigma_rejection(p, fit_sphere, k_sigma, max_iter, min_points, centred=False)
+    if failed is not None:
+        return failed
     f = fit_sphere(p[mask])
     if not f:
         return f
@@ -340,10 +344,10 @@ def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
     keep = trim_largest(r, fraction)
     val = float(np.ptp(r[keep])) if keep.any() else float("nan")
     if scales is None:
-        sc = np.full(r.size, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+        sc = np.full(r.size, robust_sigma(r))
     else:
         # fitted on all but gross outliers (the trimmed set would lose the high-σ points' tails)
-        core = np.abs(r - np.median(r)) <= 6.0 * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        core = np.abs(r - np.median(r)) <= 6.0 * robust_sigma(r)
         sc = _fitted_scales(r[core], np.asarray(scales, dtype=float), core)
     g = np.random.default_rng(rng)
     sims = g.normal(0.0, 1.0, (n_boot, r.size)) * sc[None, :]
