@@ -33,37 +33,18 @@ import _timing  # noqa: E402,F401  (one thread per library, inherited by the sub
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import os  # noqa: E402
-import signal  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
-
-def start_device(*args):
-    proc = subprocess.Popen([sys.executable, "-m", "ulscal.cli.main", "sim-device", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    line = proc.stdout.readline()
-    if not line.startswith("port: "):
-        proc.kill()
-        raise RuntimeError(f"sim-device did not start: {line!r}")
-    return proc, line.split(" ", 1)[1].strip()
-
-
-def stop_device(proc) -> None:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+from ulscal.sim.device_process import start_sim_device, stop_sim_device  # noqa: E402
 
 
 def throughput(baud: int, n_profiles: int) -> dict:
     from ulscal.protocol import TABLE, wire_time_s
     from ulscal.protocol.client import ProfileReceived, ScannerClient
 
-    proc, port = start_device("--pty", "--source", "synthetic", "--baud", str(baud), "--motion-steps-per-s", "1e6")
+    proc, port = start_sim_device("--pty", "--source", "synthetic", "--baud", str(baud), "--motion-steps-per-s", "1e6")
     try:
         with ScannerClient(port, baud=baud) as c:
             c.connect()
@@ -101,7 +82,7 @@ def throughput(baud: int, n_profiles: int) -> dict:
                     "retransmitted": c.stats.retransmitted, "bad_frames": dict(c.stats.bad_frames),
                     "link": "pty, device in a separate process (ulscal sim-device --source synthetic)"}
     finally:
-        stop_device(proc)
+        stop_sim_device(proc)
 
 
 def memory(step_deg: float, sector=(-85.0, 85.0)) -> dict:
@@ -116,7 +97,7 @@ def memory(step_deg: float, sector=(-85.0, 85.0)) -> dict:
     cal = work / "cal.json"
     write_calibration(cal, true_calibration(load_device("uls100")))
     out = work / "capture.ulsraw"
-    proc, port = start_device("--pty", "--source", "synthetic", "--no-pacing", "--baud", "921600",
+    proc, port = start_sim_device("--pty", "--source", "synthetic", "--no-pacing", "--baud", "921600",
                               "--motion-steps-per-s", "1e6")
     try:
         t0 = time.monotonic()
@@ -155,7 +136,7 @@ def memory(step_deg: float, sector=(-85.0, 85.0)) -> dict:
                        "= `ulscal scan --no-convert`"}
         return doc
     finally:
-        stop_device(proc)
+        stop_sim_device(proc)
         for f in work.iterdir():
             f.unlink()
         work.rmdir()

@@ -5,9 +5,7 @@ plus `--port sim`, refusals and the command-line surface."""
 
 import json
 import os
-import signal
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -17,6 +15,7 @@ from ulscal.capture.rawfile import read_header, summarize
 from ulscal.capture.synthetic import true_calibration
 from ulscal.cli.main import main
 from ulscal.io.clouds import read_cloud
+from ulscal.sim.device_process import start_sim_device, stop_sim_device
 from ulscal.sim.emulator import load_truth
 from ulscal.scanner.device import load_device
 
@@ -30,29 +29,17 @@ def cal(tmp_path_factory):
     return p
 
 
-def start_sim_device(*args):
-    proc = subprocess.Popen([sys.executable, "-m", "ulscal.cli.main", "sim-device", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    line = proc.stdout.readline()
-    assert line.startswith("port: "), (line, proc.stderr.read() if proc.poll() is not None else "")
-    return proc, line.split(" ", 1)[1].strip()
+def start(*args):
+    return start_sim_device(*args, stderr=subprocess.PIPE)
 
 
 def stop(proc):
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    proc.stdout.close()
-    proc.stderr.close()
-    return proc.returncode
+    return stop_sim_device(proc)
 
 
 def test_170_degree_scan_over_a_pty_converts_onto_the_ground_truth(cal, tmp_path, capsys):
     truth_dir = tmp_path / "truth"
-    proc, port = start_sim_device("--pty", "--scene", "wall:1.0:10", "--truth-dir", str(truth_dir),
+    proc, port = start("--pty", "--scene", "wall:1.0:10", "--truth-dir", str(truth_dir),
                                   "--motion-steps-per-s", "1e5", "--seed", "3")
     try:
         assert port.startswith("/dev/")
@@ -117,7 +104,7 @@ def test_wrong_calibration_and_bad_arguments_are_refused(cal, tmp_path, capsys):
 
 
 def test_sim_device_on_tcp_prints_its_url_and_stops_on_sigterm():
-    proc, port = start_sim_device("--tcp", "0", "--source", "synthetic")
+    proc, port = start("--tcp", "0", "--source", "synthetic")
     try:
         assert port.startswith("socket://127.0.0.1:")
         from ulscal.protocol.client import ScannerClient
@@ -144,3 +131,8 @@ def test_scan_of_a_port_nobody_answers_fails_fast_with_a_clear_message(cal, tmp_
     err = capsys.readouterr().err
     assert rc == 2 and not out.exists()
     assert "no answer from" in err and "check cable, baud rate and address" in err
+
+
+def test_a_sim_device_that_cannot_start_says_so():
+    with pytest.raises(RuntimeError, match="did not start.*no-such-option"):
+        start("--no-such-option")
