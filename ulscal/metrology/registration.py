@@ -18,8 +18,12 @@ Method
 4. **Checks.** *fitness* — the fraction of scan points within the inlier distance of the model
    — and the inlier RMSE. Below ``min_fitness`` the scan is not taken to be of this jig
    (`RegistrationError`). *Uniqueness*: ``n_verify`` restarts from the solution perturbed by
-   up to ±30 mm and ±5° (seeded) must come back to the same pose within 0.1 mm and 0.01°; a
-   restart that settles elsewhere with a fitness as good (within 0.02) means the scan does not
+   up to ±30 mm and ±5° (seeded) must come back to the same pose — one that places no scanned
+   point further from where the solution puts it than the scan's own inlier RMSE about the
+   model, and at least 0.25 mm (a quarter of the ±1 mm tolerance of the Table-1 lengths): two
+   such poses cannot be told apart by the scan; ICP stops within its own convergence tolerance, which about a weakly
+   constrained axis, e.g. the normal of the one plate scanned, reaches a few hundredths of a
+   degree: 0.04° moves points 0.1 m away by 0.07 mm); a restart that settles elsewhere with a fitness as good (within 0.02) means the scan does not
    single out one pose (a symmetric or sliding solution) and is reported as a failure, never
    as a pose; one that settles elsewhere with a better fitness replaces the solution (and the
    check is repeated). *Conditioning*: the point-to-plane normal matrix must constrain all
@@ -47,6 +51,7 @@ __all__ = ["ModelPoints", "RegistrationResult", "model_points", "register", "pos
 _SCHEDULE_M = (0.2, 0.1, 0.05, 0.025, 0.012, 0.006)
 _SAME_MM = 0.1
 _SAME_DEG = 0.01
+_SAME_SHIFT_MM = 0.25      # restarts: the same pose when no scanned point moves further (or the RMSE)
 
 
 @dataclass(frozen=True)
@@ -374,11 +379,12 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
             Tk, _ = _icp(src, tgt, T_start, sched)
             fk, rk = _evaluate(src, tgt, Tk, d_in)
             dmm, ddeg = pose_difference(T, Tk)
-            same = dmm <= _SAME_MM and ddeg <= _SAME_DEG
+            shift_mm = float(np.max(np.linalg.norm(apply_points(Tk, src) - apply_points(T, src), axis=1))) * 1e3
+            same = shift_mm <= max(_SAME_SHIFT_MM, rmse * 1e3)
             verify.append({"start_offset_mm": float(np.linalg.norm(dt) * 1e3),
                            "start_rotation_deg": float(np.degrees(np.linalg.norm(rv))),
                            "converged_offset_mm": dmm, "converged_rotation_deg": ddeg,
-                           "fitness": fk, "same_pose": bool(same)})
+                           "converged_point_shift_mm": shift_mm, "fitness": fk, "same_pose": bool(same)})
             if not same:
                 if fk > fit + 0.02 and (better is None or fk > better[1]):
                     better = (Tk, fk, rk)
@@ -386,7 +392,7 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
                     raise RegistrationError(
                         f"ambiguous registration: a restart {verify[-1]['start_offset_mm']:.0f} mm / "
                         f"{verify[-1]['start_rotation_deg']:.1f}° away settles {dmm:.2f} mm / {ddeg:.3f}° from the "
-                        f"solution with a fitness as good ({fk:.3f} vs {fit:.3f}): the scan does not single out "
+                        f"solution (scan points up to {shift_mm:.2f} mm apart) with a fitness as good ({fk:.3f} vs {fit:.3f}): the scan does not single out "
                         f"one pose of the jig", {"fitness": fit, "verify": verify})
         if better is None:
             break
