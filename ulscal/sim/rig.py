@@ -7,7 +7,7 @@ import numpy as np
 from ulscal.jigs.targets import WHITE_ALBEDO
 from ulscal.sim.scene import Scene
 from ulscal.sim.stripe import VirtualScanner
-from ulscal.sim.targets_render import render_rig_image
+from ulscal.sim.targets_render import render_rig_image, rig_radiance
 
 __all__ = ["render_rig_pair", "slid_mount"]
 
@@ -41,12 +41,13 @@ def render_rig_pair(dev, rig, *, seed: int = 0, noise: bool = True, target_fract
     vs = VirtualScanner(dev, Scene.from_jig(rig, np.eye(4)), medium="air", ambient_e=0.0, speckle_seed=seed)
     T_rig_head = slid_mount(rig, slide_m)
     key = [] if slide_m == 0.0 else [int(round(float(slide_m) * 1e6)) % 2**31]   # fresh noise per stop
-    nominal_off = render_rig_image(dev, rig, noise=False, illumination_e=illum0, T_rig_head=T_rig_head)
+    prepared = rig_radiance(dev, rig, T_rig_head=T_rig_head)          # the geometry, rendered once
+    nominal_off = render_rig_image(dev, rig, noise=False, illumination_e=illum0, prepared=prepared)
     probe = vs.render_at_angle(T_rig_head, noise=False, ground_truth=False)
     peak = float(np.max(probe.laser_expected_e + nominal_off.signal_e))
     scale = min(1.0, target_fraction * full / max(peak, 1e-9))
     off = render_rig_image(dev, rig, rng=np.random.default_rng([seed, 0, *key]), noise=noise, illumination_e=illum0 * scale,
-                           T_rig_head=T_rig_head)
+                           prepared=prepared)
     on = vs.render_at_angle(T_rig_head, rng=np.random.default_rng([seed, 1, *key]), noise=noise,
                             exposure_us=sensor.exposure_us * scale, extra_e=off.signal_e)
     return off, on

@@ -59,7 +59,8 @@ from ulscal.jigs.targets import WHITE_ALBEDO
 from ulscal.sim.sensor import expose
 
 __all__ = [
-    "TargetImage", "RigImage", "Surface", "render_target_view", "render_rig_image", "render_surfaces",
+    "TargetImage", "RigImage", "RigRadiance", "Surface", "render_target_view", "render_rig_image", "rig_radiance",
+    "render_surfaces",
     "random_board_poses", "project_points", "board_surface", "box_surfaces",
 ]
 
@@ -612,33 +613,32 @@ def box_surfaces(T_cam_obj, size_m, albedo: float, *, group: int | None = None, 
     return faces
 
 
-def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_e: float | None = None,
-                     background_albedo: float = 0.08, ambient: float = 0.5, vignetting: float = 0.1,
-                     spacing_px: float = 0.5, T_rig_head=None) -> RigImage:
-    """Render the laser-off image of the calibration rig (in air, no ports).
+@dataclass(frozen=True)
+class RigRadiance:
+    """The noise-free radiance of the rig seen from one camera pose (`rig_radiance`): what the
+    laser-off images of one rig stop share, whatever their illumination and noise.
 
-    The camera sits at ``T_rig_cam = T_rig_head @ device.T_head_cam``, with the rig's mounting
-    ``rig.mount["T_rig_head"]`` unless ``T_rig_head`` (4×4) is given (e.g. a slid rig). Every rig
-    object (boxes and plates, in their material's albedo) and every target (printed on its
-    plate; it wins against the coplanar plate face) is rendered with visibility.
-
-    Parameters
+    Attributes
     ----------
-    rig : ulscal.jigs.models.JigModel
-        ``.objects`` (JigObject: ``shape`` "box"/"plate", ``params["size_m"]``,
-        ``T_frame_obj``, ``material.albedo``), ``.targets`` (TargetPlacement: ``name``,
-        ``target``, ``T_rig_board``), ``.mount["T_rig_head"]``.
-    Other parameters as in `render_target_view`.
-
-    Returns
-    -------
-    RigImage
-
-    Raises
-    ------
-    NotImplementedError
-        For rig objects other than boxes and plates.
+    radiance : ndarray, shape (H, W)
+        Composited radiance before the PSF (`render_surfaces`).
+    front : ndarray of int, shape (H, W)
+        Front-most group per pixel (−1: background).
+    T_rig_cam : ndarray, shape (4, 4)
+    target_group : dict str → int
+        Group number of each target's print.
     """
+
+    radiance: np.ndarray = field(repr=False)
+    front: np.ndarray = field(repr=False)
+    T_rig_cam: np.ndarray
+    target_group: dict
+
+
+def rig_radiance(device, rig, *, T_rig_head=None, background_albedo: float = 0.08, ambient: float = 0.5,
+                 spacing_px: float = 0.5) -> RigRadiance:
+    """Render the rig's noise-free radiance from the camera at ``T_rig_head @ device.T_head_cam``
+    (the geometry part of `render_rig_image`, which takes its result as ``prepared``)."""
     if T_rig_head is None:
         if "T_rig_head" not in rig.mount:
             raise ValueError(f"rig {getattr(rig, 'name', '?')!r} has no mount 'T_rig_head' (has {sorted(rig.mount)})")
@@ -660,7 +660,48 @@ def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_
                                       group=g))
     radiance, front = render_surfaces(device, surfaces, medium="air", background_albedo=background_albedo,
                                       ambient=ambient, spacing_px=spacing_px)
-    image, signal = _lens_and_sensor(device, radiance, illumination_e=illumination_e, vignetting=vignetting,
+    return RigRadiance(radiance, front, T_rig_cam, target_group)
+
+
+def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_e: float | None = None,
+                     background_albedo: float = 0.08, ambient: float = 0.5, vignetting: float = 0.1,
+                     spacing_px: float = 0.5, T_rig_head=None, prepared: RigRadiance | None = None) -> RigImage:
+    """Render the laser-off image of the calibration rig (in air, no ports).
+
+    The camera sits at ``T_rig_cam = T_rig_head @ device.T_head_cam``, with the rig's mounting
+    ``rig.mount["T_rig_head"]`` unless ``T_rig_head`` (4×4) is given (e.g. a slid rig). Every rig
+    object (boxes and plates, in their material's albedo) and every target (printed on its
+    plate; it wins against the coplanar plate face) is rendered with visibility.
+
+    Parameters
+    ----------
+    rig : ulscal.jigs.models.JigModel
+        ``.objects`` (JigObject: ``shape`` "box"/"plate", ``params["size_m"]``,
+        ``T_frame_obj``, ``material.albedo``), ``.targets`` (TargetPlacement: ``name``,
+        ``target``, ``T_rig_board``), ``.mount["T_rig_head"]``.
+    prepared : RigRadiance, optional
+        The radiance of this rig from this pose (`rig_radiance`), when several images of one
+        pose are wanted (e.g. a noise-free probe and the noisy image): the geometry is rendered
+        once; ``T_rig_head``, ``background_albedo``, ``ambient`` and ``spacing_px`` are then
+        those it was made with.
+    Other parameters as in `render_target_view`.
+
+    Returns
+    -------
+    RigImage
+
+    Raises
+    ------
+    NotImplementedError
+        For rig objects other than boxes and plates.
+    """
+    if prepared is None:
+        prepared = rig_radiance(device, rig, T_rig_head=T_rig_head, background_albedo=background_albedo,
+                                ambient=ambient, spacing_px=spacing_px)
+    T_rig_cam = prepared.T_rig_cam
+    T_cam_rig = invert(T_rig_cam)
+    front = prepared.front
+    image, signal = _lens_and_sensor(device, prepared.radiance, illumination_e=illumination_e, vignetting=vignetting,
                                      rng=rng, noise=noise)
     cam = device.camera
     corners_px, corners_vis = {}, {}
@@ -670,7 +711,7 @@ def render_rig_image(device, rig, *, rng=None, noise: bool = True, illumination_
         vis = ok & (float(T[:3, 2] @ T[:3, 3]) > 0.0) & _in_image(q, cam.width_px, cam.height_px)
         iu = np.clip(np.rint(q[:, 0]).astype(int), 0, cam.width_px - 1)
         iv = np.clip(np.rint(q[:, 1]).astype(int), 0, cam.height_px - 1)
-        vis &= front[iv, iu] == target_group[tp.name]
+        vis &= front[iv, iu] == prepared.target_group[tp.name]
         corners_px[tp.name] = q
         corners_vis[tp.name] = vis
     return RigImage(image, corners_px, corners_vis, T_rig_cam, signal)
