@@ -62,19 +62,23 @@ def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_
     -------
     image : ndarray, shape (H, W), uint8 for ≤ 8-bit sensors else uint16, DN.
     """
-    e = np.asarray(signal_e, dtype=np.float64).copy()
+    e = np.array(signal_e, dtype=np.float64)                      # a copy: the caller's stays
     if laser_e is not None:
         lz = np.asarray(laser_e, dtype=np.float64)
         if noise and speckle_grains is not None:
-            lit = np.flatnonzero(lz.reshape(-1) > 0)      # speckle only where laser light falls
-            lz = lz.copy()
-            lz.reshape(-1)[lit] *= speckle_factor(lit.size, speckle_grains, speckle_rng or rng)
-        e += lz
+            flat = lz.reshape(-1)
+            lit = np.flatnonzero(flat > 0)                            # speckle only where laser light falls
+            e.reshape(-1)[lit] += flat[lit] * speckle_factor(lit.size, speckle_grains, speckle_rng or rng)
+        else:
+            e += lz
     e += sensor.dark_current_e_per_s * sensor.exposure_us * 1e-6
     if noise:
-        e = rng.poisson(np.maximum(e, 0.0)).astype(np.float64)
+        np.maximum(e, 0.0, out=e)
+        e = rng.poisson(e).astype(np.float64)
         e += rng.normal(0.0, sensor.read_noise_e, size=e.shape)
-    e = np.clip(e, 0.0, sensor.full_well_e)
-    dn = np.rint(e / sensor.gain_e_per_dn + sensor.black_level_dn)
-    dn = np.clip(dn, 0, sensor.max_dn)
-    return dn.astype(np.uint8 if sensor.adc_bits <= 8 else np.uint16)
+    np.clip(e, 0.0, sensor.full_well_e, out=e)
+    e /= sensor.gain_e_per_dn
+    e += sensor.black_level_dn
+    np.rint(e, out=e)
+    np.clip(e, 0, sensor.max_dn, out=e)
+    return e.astype(np.uint8 if sensor.adc_bits <= 8 else np.uint16)

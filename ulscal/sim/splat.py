@@ -16,12 +16,15 @@ back-projects — the two never share a code path.
 
 from __future__ import annotations
 
+import math
+
+import cv2
 import numpy as np
 from scipy.special import ndtr
 
 from ulscal.geometry._checks import as_vectors
 
-__all__ = ["splat", "splat_normalized"]
+__all__ = ["splat", "splat_normalized", "splat_smooth"]
 
 _CHUNK = 1 << 15
 _FLUSH = 1 << 23   # pixel contributions gathered before one bincount over the image
@@ -122,3 +125,63 @@ def splat_normalized(shape_hw, q_px, value, sigma_px, *, coverage_floor: float =
     den = splat(shape_hw, q_px, 1.0, sigma_px, nsigma=nsigma)
     img = np.where(den > coverage_floor, num / np.maximum(den, coverage_floor), 0.0)
     return img, den
+
+
+def splat_smooth(shape_hw, q_px, weight, sigma_px, *, classes_per_octave: int = 4) -> np.ndarray:
+    """`splat` for a smooth field of many wide footprints (a glow), at a fraction of its cost.
+
+    Each sample's energy is laid on its four nearest pixels (bilinear: energy and centroid kept
+    exactly), the samples are grouped by footprint width into ``classes_per_octave`` classes an
+    octave (each width rounded to its class's in the log, ≤ 9 % off at 4), and each class's
+    image is blurred once with its Gaussian, less the bilinear tent's own variance (1/6 px²).
+    Energy falling outside the image is lost, as in `splat`. Differences from `splat`: a
+    footprint's width is its class's, its profile is a Gaussian sampled at pixel centres
+    rather than integrated over pixels — a few per cent of a footprint's peak, nothing of its
+    energy or its centre. For narrow features (a laser stripe) use `splat`.
+
+    Parameters
+    ----------
+    shape_hw : (int, int)
+    q_px : array_like, shape (N, 2)
+        Sample positions (u, v), px.
+    weight : array_like, shape (N,)
+    sigma_px : array_like, shape (N,)
+        Footprint standard deviations, px, ≥ 0.5.
+    classes_per_octave : int
+
+    Returns
+    -------
+    image : ndarray, shape (H, W), float64
+    """
+    H, W = int(shape_hw[0]), int(shape_hw[1])
+    q = as_vectors(q_px, 2, "q_px").reshape(-1, 2)
+    n = q.shape[0]
+    w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (n,))
+    s = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,))
+    if np.any(s < 0.5):
+        raise ValueError("sigma_px must be >= 0.5 px (narrower footprints: use splat)")
+    out = np.zeros((H, W))
+    keep = np.isfinite(q).all(axis=1) & (w != 0) & np.isfinite(s)
+    if not keep.any():
+        return out
+    q, w, s = q[keep], w[keep], s[keep]
+    cls = np.rint(classes_per_octave * np.log2(s / 0.5)).astype(np.int64)
+    P = int(np.ceil(5.0 * 0.5 * 2.0 ** (cls.max() / classes_per_octave))) + 2        # pad: the widest 5 σ
+    Hp, Wp = H + 2 * P, W + 2 * P
+    inside = (q[:, 0] > -P + 1) & (q[:, 0] < W + P - 2) & (q[:, 1] > -P + 1) & (q[:, 1] < H + P - 2)
+    q, w, cls = q[inside], w[inside], cls[inside]
+    u0 = np.floor(q[:, 0]).astype(np.int64)
+    v0 = np.floor(q[:, 1]).astype(np.int64)
+    fu = q[:, 0] - u0
+    fv = q[:, 1] - v0
+    base = (v0 + P) * Wp + (u0 + P)
+    for c in np.unique(cls):
+        m = cls == c
+        b, a_u, a_v, ww = base[m], fu[m], fv[m], w[m]
+        lin = np.concatenate([b, b + 1, b + Wp, b + Wp + 1])
+        val = np.concatenate([ww * (1 - a_u) * (1 - a_v), ww * a_u * (1 - a_v), ww * (1 - a_u) * a_v, ww * a_u * a_v])
+        img = np.bincount(lin, weights=val, minlength=Hp * Wp).reshape(Hp, Wp)
+        sg = math.sqrt(max((0.5 * 2.0 ** (c / classes_per_octave)) ** 2 - 1.0 / 6.0, 1e-6))
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=sg, sigmaY=sg, borderType=cv2.BORDER_CONSTANT)
+        out += img[P:P + H, P:P + W]
+    return out

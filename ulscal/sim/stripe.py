@@ -38,7 +38,7 @@ from ulscal.optics.water import Water
 from ulscal.scanner.kinematics import HeadKinematics
 from ulscal.sim.scene import Scene
 from ulscal.sim.sensor import expose, speckle_grains_per_pixel
-from ulscal.sim.splat import splat
+from ulscal.sim.splat import splat, splat_smooth
 from ulscal.sim.trace import trace_out_through_port
 from ulscal.sim.water_types import WaterType, get_water_type
 
@@ -439,11 +439,12 @@ class VirtualScanner:
         gap = np.concatenate([gap, gap[:, -1:]], axis=1).reshape(-1)
         sig = np.maximum(self.device.optics.psf_sigma_px, 0.6 * np.where(np.isfinite(gap), gap, 1.0))
         sig = np.minimum(sig, 16.0)
-        # The glow is smooth: splat it on a grid 8× coarser, then spread it back (energy kept).
+        # The glow is smooth: splat it on a grid 8× coarser (`splat_smooth`: energy and centroids
+        # kept, footprint widths in classes of 2^(1/4)), then spread it back (energy kept).
         f = 8
         H, W = out.shape
-        low = splat(((H + f - 1) // f, (W + f - 1) // f), (q[ok] + 0.5) / f - 0.5, e[ok],
-                    np.maximum(sig[ok] / f, 0.5))
+        low = splat_smooth(((H + f - 1) // f, (W + f - 1) // f), (q[ok] + 0.5) / f - 0.5, e[ok],
+                           np.maximum(sig[ok] / f, 0.5))
         up = np.repeat(np.repeat(low, f, axis=0), f, axis=1)[:H, :W] / (f * f)
         from scipy.ndimage import uniform_filter
 
