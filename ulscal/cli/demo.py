@@ -43,6 +43,7 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     from ulscal.optics.water import Water
     from ulscal.scanner.device import load_device
 
+    t_demo = time.perf_counter()
     dev = load_device(device)                   # the camera and port of stages 2–5 too
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,18 +97,17 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     print(f"  a pinhole with f × {n_w:.3f} is wrong by up to {summary['scaled_pinhole_error_at_1m']['max_px']:.1f} px "
           f"({summary['scaled_pinhole_error_at_1m']['max_lateral_mm']:.1f} mm at 1 m) at the image corners")
     print(f"  wrote {out / 'flatport_demo.json'} and {out / 'flatport_error.png'}")
-    t_stage = time.perf_counter()
-    summary["calibration"] = _calibration_stage(out, device, rig_stops=rig_stops, n_boards=n_boards)
-    summary["calibration"]["seconds"] = time.perf_counter() - t_stage
-    t_stage = time.perf_counter()
-    summary["scan"] = _scan_stage(out, device, water, sector_deg, step_deg)
-    summary["scan"]["seconds"] = time.perf_counter() - t_stage
-    t_stage = time.perf_counter()
-    summary["cloud"] = _cloud_stage(out, device)
-    summary["cloud"]["seconds"] = time.perf_counter() - t_stage
-    t_stage = time.perf_counter()
-    summary["report"] = _report_stage(out)
-    summary["report"]["seconds"] = time.perf_counter() - t_stage
+    summary["camera_model_seconds"] = time.perf_counter() - t_demo
+    print(f"  ({summary['camera_model_seconds']:.1f} s)")
+    for key, stage in (("calibration", lambda: _calibration_stage(out, device, rig_stops=rig_stops, n_boards=n_boards)),
+                       ("scan", lambda: _scan_stage(out, device, water, sector_deg, step_deg)),
+                       ("cloud", lambda: _cloud_stage(out, device)),
+                       ("report", lambda: _report_stage(out))):
+        t_stage = time.perf_counter()
+        summary[key] = stage()
+        summary[key]["seconds"] = time.perf_counter() - t_stage
+        print(f"  ({summary[key]['seconds']:.1f} s)")
+    summary["seconds"] = time.perf_counter() - t_demo
     from ulscal.io.files import to_plain
 
     (out / "demo.json").write_text(json.dumps(to_plain(summary), indent=2))
@@ -126,7 +126,8 @@ def _calibration_stage(out: Path, device: str, *, rig_stops=None, n_boards: int 
     print(f"stage 2/5: factory calibration station on the virtual scanner ({n_boards} board views, "
           f"{stops} rig stops, head scan)")
     cdir = out / "calibration"
-    images = simulate_station(device, cdir / "station_images", seed=0, n_boards=n_boards, rig_slides=rig_slides_m(stops))
+    images = simulate_station(device, cdir / "station_images", seed=0, n_boards=n_boards, rig_slides=rig_slides_m(stops),
+                              workers=None)
     res = run_station(images, cdir / "cal.json", device=device, report_dir=cdir / "report", progress=False)
     dev = load_device(device)
     cal = res.calibration.to_dict()
@@ -182,8 +183,11 @@ def _scan_stage(out: Path, device: str, water, sector_deg, step_deg: float) -> d
         if old.exists():
             old.unlink()               # a fresh scan (a kept file would be resumed)
     baud = 921600
+    from ulscal.sim.parallel import worker_count
+
     em = build_emulator(device=device, scene="test_jig", source="rendered", seed=0, temperature_c=water.temperature_c,
-                        salinity_psu=water.salinity_psu, water_type="clear", baud=baud, truth_dir=out / "scan_truth")
+                        salinity_psu=water.salinity_psu, water_type="clear", baud=baud, truth_dir=out / "scan_truth",
+                        render_workers=(n_render := worker_count()))
     em.start()
     try:
         cfg = ScanConfig(port=em.port, calibration=out / "calibration" / "cal.json", out=capture, sector_start_deg=a,
@@ -192,8 +196,9 @@ def _scan_stage(out: Path, device: str, water, sector_deg, step_deg: float) -> d
         res = ScanSession(cfg, progress=True).run()
     finally:
         em.stop()
+    limit = "the link is the limit" if res.link_use > 0.8 else f"the renderer is the limit, {n_render} process(es)"
     print(f"  {res.n_profiles}/{res.n_planned} profiles in {res.duration_s:.0f} s ({res.profiles_per_s:.1f} profiles/s, "
-          f"the renderer is the limit; link {100 * res.link_use:.0f} % of {baud} baud) -> {capture}")
+          f"{limit}; link {100 * res.link_use:.0f} % of {baud} baud) -> {capture}")
     if not res.complete:
         raise SystemExit(f"ulscal demo: the scan is missing {len(res.missing)} profiles")
     return {"file": str(capture), **{k: v for k, v in res.to_dict().items() if k not in ("link_stats", "device")}}
@@ -242,7 +247,10 @@ def _print_summary(out: Path, summary: dict) -> None:
             ("scan profiles", f"{summary['scan']['n_profiles']}", summary["scan"]["file"]),
             ("cloud points", f"{cl['points']}", cl["file"]),
             ("cloud error vs truth", f"median {cl['error_median_mm']:.2f} mm, 95 % {cl['error_p95_mm']:.2f} mm", ""),
-            ("report verdict", str(rep.get("verdict", "?")), str(out / "report" / "report.html"))]
+            ("report verdict", str(rep.get("verdict", "?")), str(out / "report" / "report.html")),
+            ("time", f"{summary['seconds']:.0f} s: camera model {summary['camera_model_seconds']:.1f}, station "
+                     f"{cal['seconds']:.0f}, scan {summary['scan']['seconds']:.0f}, cloud {cl['seconds']:.0f}, "
+                     f"report {rep['seconds']:.0f}", "")]
     feats = rep.get("features", [])
     for f in feats:
         if f.get("measured_mm") is not None and f.get("nominal_mm") is not None:

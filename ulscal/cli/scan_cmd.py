@@ -68,6 +68,24 @@ def _add_sim_options(p) -> None:
                    help="hold buffer of the simulated device, profiles (default: %(default)s)")
     g.add_argument("--sim-motion-steps-per-s", dest="sim_motion", type=float, default=None,
                    help="head speed of the simulated device, motor steps/s (default: the device profile's)")
+    g.add_argument("--sim-render-workers", dest="sim_render_workers", type=_workers_arg, default=1, metavar="N|auto",
+                   help="processes rendering the simulated device's frames ahead (auto: one per core; "
+                        "the profiles are the same; default: %(default)s)")
+
+
+def _workers_arg(text: str):
+    """``N`` (≥ 1) or ``auto`` (one per core: `ulscal.sim.parallel.worker_count`)."""
+    import argparse
+
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto'; got {text!r}")
+    return n
 
 
 def add_scan_parser(sub) -> None:
@@ -146,7 +164,16 @@ def add_sim_device_parser(sub) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC", help="inject a fault (repeatable)")
     p.add_argument("--truth-dir", default=None, metavar="DIR",
                    help="rendered source: write the exact ground truth of every profile to DIR/step_<s>_<±1>.npz")
+    p.add_argument("--render-workers", type=_workers_arg, default=1, metavar="N|auto",
+                   help="rendered source: processes rendering a scan line ahead (auto: one per core; the profiles "
+                        "are the same; default: %(default)s)")
     p.set_defaults(func=run_sim_device_cmd)
+
+
+def _n_workers(n) -> int:
+    from ulscal.sim.parallel import worker_count
+
+    return worker_count() if n is None else int(n)
 
 
 def run_sim_device_cmd(args) -> int:
@@ -160,7 +187,7 @@ def run_sim_device_cmd(args) -> int:
                         baud=args.baud, pace=not args.no_pacing, address=args.address,
                         serial_number=args.serial_number, held=args.held, motion_steps_per_s=args.motion_steps_per_s,
                         frame_rate_hz=args.frame_rate_hz, faults=args.fault, truth_dir=args.truth_dir,
-                        tcp_port=args.tcp, host=args.host)
+                        tcp_port=args.tcp, host=args.host, render_workers=_n_workers(args.render_workers))
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -205,7 +232,8 @@ def run_scan_cmd(args) -> int:
         em = build_emulator(device=args.sim_device, scene=args.sim_scene, source=args.sim_source,
                             seed=args.sim_seed, temperature_c=args.water_temp_c, salinity_psu=args.salinity_psu,
                             water_type=args.sim_water_type, baud=args.baud if args.baud in _bauds() else 115200,
-                            held=args.sim_held, motion_steps_per_s=args.sim_motion, faults=args.sim_fault)
+                            held=args.sim_held, motion_steps_per_s=args.sim_motion, faults=args.sim_fault,
+                            render_workers=_n_workers(args.sim_render_workers))
         em.start()
         port = em.port
         print(f"ulscal scan: the emulator serves {em.source.device_name} ({em.serial_number}) on {port} "

@@ -37,7 +37,8 @@ def add_station_parser(stages) -> None:
     s.add_argument("--serial", metavar="SN", help="serial number (default: the station's or the device profile's)")
     s.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (JSON)")
     s.add_argument("--report", metavar="DIR", help="write report.html / report.json with plots into DIR")
-    s.add_argument("--sim", action="store_true", help="render the station images on the virtual scanner first")
+    s.add_argument("--sim", action="store_true", help="render the station images on the virtual scanner first "
+                   "(on every core; ULSCAL_WORKERS=N sets the number of processes, 1 none)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated station (default: %(default)s)")
     s.add_argument("--rig-stops", type=int, default=None, metavar="N",
                    help="with --sim: rig stops for the laser plane, home + N-1 slide positions over ±25 mm "
@@ -68,7 +69,7 @@ def run_station_cmd(args) -> int:
         if args.sim:
             print(f"rendering the station on the virtual scanner ({args.device}) into {images}", file=sys.stderr)
             simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress,
-                             **({} if args.rig_stops is None else {"rig_slides": rig_slides_m(args.rig_stops)}))
+                             workers=None, **({} if args.rig_stops is None else {"rig_slides": rig_slides_m(args.rig_stops)}))
         res = run_station(images, out, device=args.device, rig=args.rig, report_dir=args.report,
                           thresholds=thresholds, serial=args.serial, progress=not args.no_progress,
                           command_line=["ulscal", *sys.argv[1:]])

@@ -8,8 +8,10 @@ window, the hold buffer, versioning, power-up state — driven by a **profile so
   (`ulscal.sim.stripe.VirtualScanner`: forward projection through the laser window, the water
   and the camera port, radiometry, speckle, sensor noise) at the step and approach direction,
   then the onboard stripe detector (`ulscal.laser.peaks.detect_stripe`) on it, as the head's
-  DSP does. ≈ 0.1–0.5 s per 752×582 frame on one core — slower than a 115200-baud line
-  (≈ 9 profiles/s), so a scan streams at the rendering rate. Optionally writes the exact
+  DSP does. ≈ 0.07 s per 752×582 frame of the test jig on one core (`benchmarks/sim.py`:
+  15 profiles/s; the exact Poisson draw of the frame's shot noise alone is 0.02 s) — about a
+  115200-baud line's rate; ``workers`` processes render a scan line ahead (`profiles`,
+  `ulscal.sim.parallel`: the same profiles; the demo uses one per core). Optionally writes the exact
   ground truth of every profile (``truth_dir``). Used for the ground-truth acceptance test
   (a small sector at a coarse step) and by ``ulscal sim-device`` by default.
 - `SyntheticSource` — fast (≈ 1 ms per profile): smooth, realistic stripes with 0.2 px centre
@@ -186,6 +188,13 @@ class ProfileSource:
         (``index`` and ``timestamp_us`` are set by the device)."""
         raise NotImplementedError
 
+    def profiles(self, steps, direction: int, **params):
+        """`profile` of every step of a scan line, in order (a generator): what the device's
+        producer asks for. Sources that can render several at once (`RenderedSource` with
+        workers) override it; the profiles are the same."""
+        for st in steps:
+            yield self.profile(int(st), int(direction), **params)
+
     def image(self, step: int, direction: int, *, laser_on: bool, exposure_us: float, gain_db: float,
               laser_power_pct: int) -> np.ndarray:
         """A full sensor image (H, W) uint8 (or uint16) at ``step``."""
@@ -288,13 +297,23 @@ class RenderedSource(ProfileSource):
     exposure_us : float, optional
         Default exposure; None: the shortest auto exposure over the head's sector (probed every
         10°), so the brightest surface of the scene does not clip.
+    workers : int
+        Processes that render a scan line's profiles ahead (`profiles`, `ulscal.sim.parallel`);
+        1 renders in the calling thread. More than 1 needs ``scene_spec``, from which each
+        worker builds the scene again (the profiles are the same bytes).
+    scene_spec : str, optional
+        The scene spec ``scene`` was made from (`ulscal.sim.scene.scene_from_spec`).
     """
 
     def __init__(self, device, scene, *, water=None, water_type: str = "clear", seed: int = 0,
                  method: str = "cog", half_window_px: int = 3, ambient_e: float = 40.0, truth_dir=None,
-                 exposure_us: float | None = None):
+                 exposure_us: float | None = None, workers: int = 1, scene_spec: str | None = None):
+        if int(workers) > 1 and scene_spec is None:
+            raise ValueError("RenderedSource: workers > 1 needs the scene_spec the workers build the scene from")
         self.device = device
         self.scene = scene
+        self.workers = int(workers)
+        self.scene_spec = scene_spec
         self.water = water
         self.water_type = water_type
         self.seed = int(seed)
@@ -361,6 +380,20 @@ class RenderedSource(ProfileSource):
         return ProfileRecord(0, int(step), int(direction), 0, float(exposure_us), np.where(v, p.u_px, 0.0),
                              np.where(v, p.peak_dn, 0.0), np.where(v, p.quality, 0).astype(np.uint8))
 
+    def profiles(self, steps, direction: int, **params):
+        if self.workers <= 1:
+            yield from super().profiles(steps, direction, **params)
+            return
+        from ulscal.sim.parallel import run_ordered
+
+        w = self.water
+        spec = (self.device, self.scene_spec, None if w is None else (w.temperature_c, w.salinity_psu), self.water_type,
+                self.seed, self.method, self.half_window_px, self.ambient_e,
+                None if self.truth_dir is None else str(self.truth_dir), self._exposure)
+        yield from run_ordered(_worker_profile, ((int(st), int(direction), params) for st in steps),
+                               workers=self.workers, initializer=_worker_source, initargs=(spec,),
+                               preload=["ulscal.sim.emulator"])
+
     def _write_truth(self, step, direction, gt) -> None:
         path = self.truth_dir / f"step_{int(step)}_{int(direction):+d}.npz"
         tmp = path.with_suffix(".tmp.npz")
@@ -372,6 +405,25 @@ class RenderedSource(ProfileSource):
         f = vs.render(int(step), int(direction), laser=laser_on, rng=_key_rng(self.seed, step, direction, 2),
                       exposure_us=float(exposure_us), ground_truth=False)
         return f.image
+
+
+_WORKER_SOURCE: list = []
+
+
+def _worker_source(spec) -> None:
+    """Process-pool initializer: this worker's `RenderedSource` (one process, no workers)."""
+    from ulscal.optics.water import Water
+    from ulscal.sim.scene import scene_from_spec
+
+    dev, scene_spec, water, water_type, seed, method, h, ambient, truth_dir, exposure = spec
+    sc, _ = scene_from_spec(scene_spec)
+    _WORKER_SOURCE[:] = [RenderedSource(dev, sc, water=None if water is None else Water(*water), water_type=water_type,
+                                        seed=seed, method=method, half_window_px=h, ambient_e=ambient,
+                                        truth_dir=truth_dir, exposure_us=exposure)]
+
+
+def _worker_profile(step: int, direction: int, params: dict) -> ProfileRecord:
+    return _WORKER_SOURCE[0].profile(step, direction, **params)
 
 
 def load_truth(truth_dir, scan_steps: dict) -> dict:
@@ -428,6 +480,25 @@ class CachedSource(ProfileSource):
             while len(self._cache) > self.max_profiles:
                 self._cache.popitem(last=False)
         return r
+
+    def profiles(self, steps, direction, **kw):
+        steps = [int(st) for st in steps]
+        with self._lock:
+            cached = {st: self._cache.get((st, int(direction), *sorted(kw.items()))) for st in steps}
+        fresh = self.source.profiles([st for st in steps if cached[st] is None], direction, **kw)
+        try:
+            for st in steps:
+                r = cached[st]
+                if r is None:
+                    r = next(fresh)
+                    key = (st, int(direction), *sorted(kw.items()))
+                    with self._lock:
+                        self._cache[key] = r
+                        while len(self._cache) > self.max_profiles:
+                            self._cache.popitem(last=False)
+                yield r
+        finally:
+            fresh.close()
 
     def image(self, step, direction, **kw):
         return self.source.image(step, direction, **kw)
@@ -1287,13 +1358,14 @@ class EmulatedScanner:
         src = self.source
 
         def work():
+            line = src.profiles(sc.steps, sc.direction, exposure_us=float(p["exposure_us"]),
+                                threshold_dn=float(p["threshold_dn"]), gain_db=float(p["gain_db"]),
+                                laser_power_pct=int(p["laser_power_pct"]), laser_on=laser)
             try:
-                for k, st in enumerate(sc.steps):
+                for k in range(sc.steps.size):
                     if sc.cancel.is_set():
                         return
-                    rec = src.profile(int(st), sc.direction, exposure_us=float(p["exposure_us"]),
-                                      threshold_dn=float(p["threshold_dn"]), gain_db=float(p["gain_db"]),
-                                      laser_power_pct=int(p["laser_power_pct"]), laser_on=laser)
+                    rec = next(line)
                     while not sc.cancel.is_set():
                         try:
                             sc.q.put((k, rec), timeout=0.2)
@@ -1304,6 +1376,8 @@ class EmulatedScanner:
             except Exception as e:  # noqa: BLE001 - reported to the host as a device fault
                 sc.q.put(e)
                 self._wake()
+            finally:
+                line.close()
 
         sc.thread = threading.Thread(target=work, name="ulscal-emulator-source", daemon=True)
         sc.thread.start()

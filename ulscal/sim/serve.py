@@ -14,7 +14,7 @@ __all__ = ["build_emulator"]
 def build_emulator(*, device: str, scene: str, source: str, seed: int, temperature_c: float, salinity_psu: float,
                    water_type: str, baud: int, pace: bool = True, address: int = 1, serial_number=None,
                    held: int = 2048, motion_steps_per_s=None, frame_rate_hz=None, faults=(), truth_dir=None,
-                   tcp_port=None, host: str = "127.0.0.1"):
+                   tcp_port=None, host: str = "127.0.0.1", render_workers: int = 1):
     """An `ulscal.sim.emulator.EmulatedScanner` on a pty (``tcp_port`` None) or a TCP port (not started).
 
     Parameters
@@ -51,6 +51,9 @@ def build_emulator(*, device: str, scene: str, source: str, seed: int, temperatu
         Serve on this TCP port (0: any free) instead of a pty.
     host : str
         TCP address to listen on.
+    render_workers : int
+        Rendered source: processes that render a scan line ahead (`ulscal.sim.parallel`; 1: the
+        emulator's own thread). The profiles are the same.
 
     Raises
     ------
@@ -71,7 +74,8 @@ def build_emulator(*, device: str, scene: str, source: str, seed: int, temperatu
 
         sc, _ = scene_from_spec(scene)
         src = CachedSource(RenderedSource(dev, sc, water=Water(temperature_c, salinity_psu), water_type=water_type,
-                                          seed=seed, truth_dir=truth_dir), max_profiles=512)
+                                          seed=seed, truth_dir=truth_dir, workers=render_workers, scene_spec=scene),
+                           max_profiles=512)
     cfg = EmulatorConfig(address=address, serial_number=serial_number, baud=baud, pace=pace, max_held_profiles=held,
                          motion_steps_per_s=motion_steps_per_s, frame_rate_hz=frame_rate_hz)
     link = TcpLink(host, tcp_port) if tcp_port is not None else PtyLink()

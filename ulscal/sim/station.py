@@ -9,6 +9,7 @@ notebook — so that the calibration code does not import the simulator (docs/ar
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ __all__ = ["simulate_station"]
 
 def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, n_boards: int = 14,
                      board_target: str = "chessboard:9x6:30mm", seed: int = 0, progress: bool = True,
-                     rig_slides=DEFAULT_RIG_SLIDES_M) -> Path:
+                     rig_slides=DEFAULT_RIG_SLIDES_M, workers: int | None = 1) -> Path:
     """Render the station's images on the virtual scanner (true device = the profile).
 
     Parameters
@@ -43,6 +44,12 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
         The rig stops: slide positions along the rig's slide axis, m
         (`ulscal.calib.station.rig_slides_m`); the first is the mounting position
         (T_head_cam), all feed the laser plane.
+    workers : int or None
+        Worker processes; 1 (the default) renders here, None as many as
+        `ulscal.sim.parallel.worker_count` gives (``ULSCAL_WORKERS`` or the cores available).
+        The folder does not depend on it. Workers start from a fork server, which imports the
+        calling script again: a script that asks for workers must guard its top level with
+        ``if __name__ == "__main__":`` (as for any `multiprocessing` pool).
 
     Returns
     -------
@@ -52,15 +59,12 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
     from tqdm import tqdm
 
     from ulscal.calib.head import load_head_fixture, plan_head_scan
-    from ulscal.geometry.transforms import invert
     from ulscal.io.files import atomic_write_text
     from ulscal.jigs.models import load_jig
     from ulscal.jigs.targets import parse_target
     from ulscal.scanner.device import load_device
-    from ulscal.scanner.kinematics import HeadKinematics
-    from ulscal.sim.output import write_png
-    from ulscal.sim.rig import render_rig_pair
-    from ulscal.sim.targets_render import random_board_poses, render_target_view
+    from ulscal.sim.parallel import run_ordered
+    from ulscal.sim.targets_render import random_board_poses
 
     dev = load_device(device_name)
     out = Path(out_dir)
@@ -69,31 +73,70 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
     target = parse_target(board_target, what="board_target")
     rng = np.random.default_rng(seed)
     poses = random_board_poses(dev, target, n_boards, rng)
-    bar = (lambda it, **k: tqdm(it, **k)) if progress else (lambda it, **k: it)
-    for k, T in enumerate(bar(poses, desc="station: board views", unit="view")):
-        im = render_target_view(dev, target, T, rng=np.random.default_rng([seed, 1, k]))
-        write_png(out / "boards" / f"board_{k:02d}.png", im.image)
-    rig = load_jig(rig_name or f"calibration_rig_{dev.name}")
-    stops = []
-    for j, slide in enumerate(bar(list(rig_slides), desc="station: rig stops", unit="stop")):
-        off, on = render_rig_pair(dev, rig, seed=seed, slide_m=float(slide))
-        stem = "" if j == 0 else f"stop_{j:02d}_"
-        write_png(out / "rig" / f"{stem}laser_off.png", off.image)
-        write_png(out / "rig" / f"{stem}laser_on.png", on.image)
-        stops.append({"slide_m": float(slide), "laser_off": f"{stem}laser_off.png", "laser_on": f"{stem}laser_on.png"})
+    rig_spec = str(rig_name or f"calibration_rig_{dev.name}")
+    rig = load_jig(rig_spec)
     fixture = load_head_fixture(f"head_fixture_{dev.name}")
     steps, dirs = plan_head_scan(dev, fixture)
-    kin = HeadKinematics.from_head_spec(dev.head)
-    frames = []
-    for k, (s, d) in enumerate(bar(list(zip(steps, dirs)), desc="station: head scan", unit="frame")):
-        T_cam_board = invert(kin.T_body_head_at_step(int(s), int(d)) @ dev.T_head_cam) @ fixture.T_body_board
-        im = render_target_view(dev, fixture.target, T_cam_board, medium="water", n_water=1.0,
-                                rng=np.random.default_rng([seed, 2, k]))
-        name = f"head_{k:02d}.png"
-        write_png(out / "head" / name, im.image)
-        frames.append({"file": name, "step": int(s), "direction": int(d)})
+    # Every image is a function of its own seed and pose: rendered in worker processes where
+    # cores allow (`ulscal.sim.parallel`), the folder is byte for byte the same.
+    dev_spec = str(Path(device_name).resolve()) if Path(device_name).is_file() else str(device_name)
+    rig_spec = str(Path(rig_spec).resolve()) if Path(rig_spec).is_file() else rig_spec
+    ctx = (dev_spec, rig_spec, board_target, int(seed))
+    jobs = ([(ctx, "board", k, np.asarray(T, float)) for k, T in enumerate(poses)]
+            + [(ctx, "rig", j, float(slide)) for j, slide in enumerate(rig_slides)]
+            + [(ctx, "head", k, (int(s), int(d))) for k, (s, d) in enumerate(zip(steps, dirs))])
+    bar = tqdm(total=len(jobs), desc="station: board views, rig stops, head scan", unit="view",
+               disable=not progress)
+    try:
+        done = list(run_ordered(_render_station_view, [(out, *j) for j in jobs], on_done=bar.update,
+                                workers=workers, preload=["ulscal.sim.station"]))
+    finally:
+        bar.close()
+    stops = [r for (_, kind, _, _), r in zip(jobs, done) if kind == "rig"]
+    frames = [r for (_, kind, _, _), r in zip(jobs, done) if kind == "head"]
     station = {"schema": STATION_SCHEMA, "simulated": True, "device": dev.name, "serial_number": dev.serial_number,
                "board_target": board_target, "rig": rig.name, "rig_stops": stops,
                "head_scan": {"fixture": fixture.name, "frames": frames}, "seed": seed}
     atomic_write_text(out / "station.json", json.dumps(station, indent=1))
     return out
+
+
+@lru_cache(maxsize=4)
+def _station_models(device_name: str, rig_name: str, board_target: str):
+    from ulscal.calib.head import load_head_fixture
+    from ulscal.jigs.models import load_jig
+    from ulscal.jigs.targets import parse_target
+    from ulscal.scanner.device import load_device
+    from ulscal.scanner.kinematics import HeadKinematics
+
+    dev = load_device(device_name)
+    return (dev, load_jig(rig_name), parse_target(board_target, what="board_target"),
+            load_head_fixture(f"head_fixture_{dev.name}"), HeadKinematics.from_head_spec(dev.head))
+
+
+def _render_station_view(out: Path, ctx: tuple, kind: str, k: int, what):
+    """Render and write one station view (a worker's job); returns its entry in station.json."""
+    from ulscal.geometry.transforms import invert
+    from ulscal.sim.output import write_png
+    from ulscal.sim.rig import render_rig_pair
+    from ulscal.sim.targets_render import render_target_view
+
+    device_name, rig_name, board_target, seed = ctx
+    dev, rig, target, fixture, kin = _station_models(device_name, rig_name, board_target)
+    if kind == "board":
+        im = render_target_view(dev, target, what, rng=np.random.default_rng([seed, 1, k]))
+        write_png(out / "boards" / f"board_{k:02d}.png", im.image)
+        return None
+    if kind == "rig":
+        off, on = render_rig_pair(dev, rig, seed=seed, slide_m=what)
+        stem = "" if k == 0 else f"stop_{k:02d}_"
+        write_png(out / "rig" / f"{stem}laser_off.png", off.image)
+        write_png(out / "rig" / f"{stem}laser_on.png", on.image)
+        return {"slide_m": what, "laser_off": f"{stem}laser_off.png", "laser_on": f"{stem}laser_on.png"}
+    s, d = what
+    T_cam_board = invert(kin.T_body_head_at_step(s, d) @ dev.T_head_cam) @ fixture.T_body_board
+    im = render_target_view(dev, fixture.target, T_cam_board, medium="water", n_water=1.0,
+                            rng=np.random.default_rng([seed, 2, k]))
+    name = f"head_{k:02d}.png"
+    write_png(out / "head" / name, im.image)
+    return {"file": name, "step": s, "direction": d}
