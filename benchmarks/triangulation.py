@@ -12,7 +12,9 @@ spread over the device's range, 0.1 px of jitter on the columns):
   intersection; no port, no refraction) — the least a line scanner can do per point;
 - ``assemble_scan``: the whole profiles → body-frame cloud, with the table and with the exact
   path, with σ_u given per row and with σ_u estimated from the stripe
-  (`ulscal.laser.noise.stripe_noise_px`, one call per profile);
+  (`ulscal.laser.noise.stripe_noise_px`, batched); and the *default path* of a conversion —
+  σ_u estimated and a per-row stripe signal (peak DN varying along the stripe), so the
+  along-stripe blur correction runs (`assemble_scan_default_points_per_s`);
 - ``table_build_s``: building the table (nodes + certification), and its size.
 
 Best of ``--repeats`` on one core (the thread variables are set to 1 before numpy loads).
@@ -78,6 +80,8 @@ def bench_device(name: str, n_profiles: int, repeats: int) -> dict:
     profiles = stripe_profiles(model, n_profiles, DEPTHS_M[name], rng)
     q = np.concatenate([np.column_stack([p[2][p[3]], np.flatnonzero(p[3]).astype(float)]) for p in profiles])
     with_sigma = [(*p, np.full(p[2].shape, 0.1)) for p in profiles]
+    rows_f = np.arange(profiles[0][2].size, dtype=float)
+    with_signal = [(*p, None, 120.0 + 60.0 * np.sin(rows_f / 37.0 + k)) for k, p in enumerate(profiles)]
     n = q.shape[0]
 
     tab = model.triangulation_table()               # built on first use, kept on the model
@@ -93,6 +97,7 @@ def bench_device(name: str, n_profiles: int, repeats: int) -> dict:
     t_floor = best_time(lambda: pinhole_plane_triangulate(dev.camera, n_plane, d_plane, q), repeats)
     t_asm = best_time(lambda: assemble_scan(model, with_sigma), repeats)
     t_asm_est = best_time(lambda: assemble_scan(model, profiles), repeats)
+    t_asm_default = best_time(lambda: assemble_scan(model, with_signal), repeats)
     t_asm_exact = best_time(lambda: assemble_scan(model, with_sigma, method="exact"), max(1, repeats - 1))
 
     p_e, _, _, ok_e = triangulate_exact(model.camera, model.fan, q)
@@ -108,6 +113,7 @@ def bench_device(name: str, n_profiles: int, repeats: int) -> dict:
         "fast_over_floor_time_ratio": t_fast / t_floor, "fast_speedup_over_exact": t_exact / t_fast,
         "assemble_scan_points_per_s": n / t_asm,
         "assemble_scan_sigma_estimated_points_per_s": n / t_asm_est,
+        "assemble_scan_default_points_per_s": n / t_asm_default,
         "assemble_scan_exact_points_per_s": n / t_asm_exact,
         "table_build_s": t_build, "table_step_px": tab.step_px, "table_mbytes": tab.nbytes / 1e6,
         "table_trusted_fraction": tab.trusted_fraction, "table_served_fraction": float(inside.mean()),

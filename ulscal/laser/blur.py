@@ -104,13 +104,15 @@ def _local_slope_curvature(u, labels, half_window: int, min_quad: int = 5):
         W = np.linalg.solve(A.T @ A, A.T)                     # (3, n) Savitzky–Golay weights
         # element-wise sums in a fixed order (not a BLAS product): a row's result must not
         # depend on how many profiles share the batch (chunked conversion is bit-identical)
-        Uf = U[full]
-        s1 = np.zeros(Uf.shape[0])
-        s2 = np.zeros(Uf.shape[0])
+        # (over whole rows of contiguous shifted slices — the same sums per element as over the
+        # gathered windows, without gathering them)
+        s1 = np.zeros((F, H))
+        s2 = np.zeros((F, H))
         for k in range(n):
-            s1 += W[1, k] * Uf[:, k]
-            s2 += W[2, k] * Uf[:, k]
-        slope[full], curv[full] = s1, 2.0 * s2
+            uk = u_p[:, k:k + H]
+            s1 += W[1, k] * uk
+            s2 += W[2, k] * uk
+        slope[full], curv[full] = s1[full], 2.0 * s2[full]
     part = (labels > 0) & ~full
     if np.any(part):
         m = (L[part] == labels[part][:, None]).astype(float)  # (P, n) rows of the same segment

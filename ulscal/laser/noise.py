@@ -51,12 +51,12 @@ def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_
     # residual-maker of the least-squares quadratic: r = (I - A (AᵀA)⁻¹ Aᵀ) y, for full windows
     P = np.eye(n) - A @ np.linalg.solve(A.T @ A, A.T)
     up = np.pad(np.where(ok, u, 0.0), ((0, 0), (h, h)))
-    okp = np.pad(ok, ((0, 0), (h, h)))
     U = sliding_window_view(up, n, axis=1)          # (F, H, n)
-    M = sliding_window_view(okp, n, axis=1)
-    full = M.all(axis=2)
+    c_ok = np.cumsum(np.pad(ok, ((0, 0), (h + 1, h))), axis=1, dtype=np.int32)
+    full = (c_ok[:, n:] - c_ok[:, :-n]) == n        # every row of the window valid
     R = U @ P.T                                     # residuals of the centre-row window
-    mad = np.median(np.abs(R), axis=2)
+    np.abs(R, out=R)
+    mad = np.partition(R, h, axis=2)[..., h]        # the median of the 2h + 1 (no NaN here)
     sig = 1.4826 * mad / np.sqrt(np.mean(np.diag(P)))
     good = ok & full
     # pool the variances of neighbouring rows (a 15-residual MAD alone scatters by ~20 %):
@@ -75,7 +75,10 @@ def stripe_noise_px(u_px, valid, *, half_window: int = 7, pool: int = 15, floor_
     has = good.any(axis=1)
     med = np.full(u.shape[0], floor_px)
     if has.any():
-        med[has] = np.nanmedian(sig_good[has], axis=1)
+        srt = np.sort(sig_good[has], axis=1)        # NaN last: the median of each row's finite values
+        cnt = good[has].sum(axis=1)
+        i = np.arange(srt.shape[0])
+        med[has] = 0.5 * (srt[i, (cnt - 1) // 2] + srt[i, cnt // 2])
         # a profile without one full window (a short stripe: the fan grazing a sphere) takes the
         # batch's median, not the floor, which would weight its rows ~10× too much in a fit
         med[~has] = np.median(med[has])
