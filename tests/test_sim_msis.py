@@ -177,6 +177,29 @@ def centred_basin(preset, revolutions, eff, seed=0):
                          trajectory=Trajectory.static((-0.3, 0.0, 0.0)))
 
 
+def test_a_rough_wall_scatters_more_at_oblique_incidence_than_a_smooth_one():
+    e = MSIS_PRESETS["micron"].echo
+    a = np.radians([0.0, 30.0, 60.0])
+    smooth = 10 * np.log10(wall_gain(a, e))
+    rough = 10 * np.log10(wall_gain(a, e, [-3.0, -3.0, -3.0]))
+    np.testing.assert_allclose(rough, [0.0, 10 * math.log10(10 ** -0.3 * 0.75 + 0.5 * math.exp(-6.25)), -9.0],
+                               atol=0.05)
+    assert np.all(rough[1:] > smooth[1:] + 5.0)
+    np.testing.assert_allclose(wall_gain(a, e, [np.nan] * 3), wall_gain(a, e))    # NaN: the echo model's
+    hb = load_msis_scene("harbour")
+    assert set(np.unique(hb.seg_diffuse_db).tolist()) == {-6.0, -3.0, -1.0}
+    assert np.isnan(load_msis_scene("pool").seg_diffuse_db).all()                  # the paper's mirror-like tiles
+    doc = json.loads((SCENE_DIR / "msis_pool.json").read_text())
+    doc["walls"][0]["diffuse_db"] = 2.0
+    with pytest.raises(SceneFormatError, match="diffuse_db"):
+        scene_from_dict(doc)
+    doc["walls"][0]["diffuse_db"] = -4.0
+    res = simulate_msis(scene_from_dict(doc), "micron", revolutions=1, noise_free=True)
+    k = np.flatnonzero(res.detectable & (res.hit_kind == 1))
+    want = e.wall_db + 10 * np.log10(wall_gain(res.incidence_true_rad[k], e, -4.0))
+    np.testing.assert_allclose(res.echo_db_true[k], want, atol=1e-9)
+
+
 def test_wall_echo_level_normal_vs_grazing_incidence():
     e = MSIS_PRESETS["micron"].echo
     # the incidence law: specular lobe of 12° + diffuse −15 dB · cos²α

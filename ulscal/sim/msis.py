@@ -159,6 +159,10 @@ class MsisScene:
         Depth of the top and of the foot of each segment, m (z down; a top above the water is < 0).
     seg_reflectivity_db : (S,) float64
         Echo level offset of each segment's material, dB.
+    seg_diffuse_db : (S,) float64
+        Level of the material's diffuse (Lambert) scattering relative to its specular peak, dB
+        (`wall_gain`); NaN: the echo model's (`EchoModel.diffuse_db`). Rough concrete and rock
+        scatter much of the sound back at any incidence; smooth faces mirror it away.
     seg_wall : (S,) int32
         Index into ``walls`` of each segment.
     seg_n_water_world : (S, 2) float64
@@ -198,6 +202,7 @@ class MsisScene:
     seg_z_top_m: np.ndarray
     seg_z_bottom_m: np.ndarray
     seg_reflectivity_db: np.ndarray
+    seg_diffuse_db: np.ndarray
     seg_wall: np.ndarray
     seg_n_water_world: np.ndarray
     walls: tuple
@@ -317,7 +322,7 @@ def _arc_points(doc: _Doc, a: dict, key: str, sagitta_m: float, full_circle: boo
 
 
 _WALL_KEYS = {"name", "path_m", "circle", "closed", "solid", "water_side", "z_top_m", "z_bottom_m",
-              "reflectivity_db", "max_sagitta_m", "description"}
+              "reflectivity_db", "diffuse_db", "max_sagitta_m", "description"}
 _TARGET_KEYS = {"name", "xy_m", "radius_m", "z_top_m", "z_bottom_m", "strength_db", "description"}
 _SCENE_KEYS = {"schema", "name", "description", "source", "notes", "water_depth_m", "water", "seabed_reflectivity_db",
                "vehicle", "walls", "targets"}
@@ -349,7 +354,7 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
     walls_in = doc.get(d, "walls", "")
     if not isinstance(walls_in, list) or not walls_in:
         doc.fail("walls", "expected a non-empty list of walls")
-    p0s, p1s, zt, zb, refl, owner, nw = [], [], [], [], [], [], []
+    p0s, p1s, zt, zb, refl, diff, owner, nw = [], [], [], [], [], [], [], []
     walls, arcs, corners = [], [], []
     for iw, w in enumerate(walls_in):
         key = f"walls[{iw}]"
@@ -427,6 +432,7 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
             doc.fail(f"{key}.z_bottom_m", f"the wall must span some water: z_top_m={z_top} < z_bottom_m={z_bot}, "
                                           f"with z_bottom_m > 0 and z_top_m < water_depth_m={depth}")
         rdb = doc.num(w.get("reflectivity_db", 0.0), f"{key}.reflectivity_db")
+        ddb = math.nan if w.get("diffuse_db") is None else doc.num(w["diffuse_db"], f"{key}.diffuse_db", hi=0.0)
         dseg = (Q - Pa) / seg_len[:, None]
         right = np.stack([-dseg[:, 1], dseg[:, 0]], axis=1)  # starboard of the direction, seen from above
         s0 = len(p0s)
@@ -437,10 +443,12 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
         zt += [z_top] * n_s
         zb += [z_bot] * n_s
         refl += [rdb] * n_s
+        diff += [ddb] * n_s
         owner += [iw] * n_s
         walls.append({"name": wname, "closed": bool(closed), "solid": bool(solid),
                       "water_side": "right" if water_right else "left", "z_top_m": z_top, "z_bottom_m": z_bot,
-                      "reflectivity_db": rdb, "segments": (s0, s0 + n_s), "n_vertices": int(len(P))})
+                      "reflectivity_db": rdb, "diffuse_db": None if math.isnan(ddb) else ddb,
+                      "segments": (s0, s0 + n_s), "n_vertices": int(len(P))})
         # corners at the vertices (not at the samples inside an arc)
         n = len(P)
         idx = range(n) if closed else range(1, n - 1)
@@ -502,7 +510,7 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
         name=name, description=str(d.get("description", "")), source=str(d.get("source", "")), path=source,
         water_depth_m=depth, temperature_c=temp, salinity_psu=sal, seabed_reflectivity_db=seabed_db,
         seg_p0_world_m=arr(p0s, (-1, 2)), seg_p1_world_m=arr(p1s, (-1, 2)), seg_z_top_m=arr(zt, (-1,)),
-        seg_z_bottom_m=arr(zb, (-1,)), seg_reflectivity_db=arr(refl, (-1,)),
+        seg_z_bottom_m=arr(zb, (-1,)), seg_reflectivity_db=arr(refl, (-1,)), seg_diffuse_db=arr(diff, (-1,)),
         seg_wall=np.asarray(owner, dtype=np.int32), seg_n_water_world=arr(nw, (-1, 2)),
         walls=tuple(walls), arcs=tuple(arcs),
         tgt_xy_world_m=arr(txy, (-1, 2)), tgt_radius_m=arr(tr, (-1,)), tgt_z_top_m=arr(tzt, (-1,)),
@@ -1086,11 +1094,20 @@ def dead_reckoning(trajectory: Trajectory, t0_s: float, t_end_s: float, noise: D
 
 
 # ============================================================================= physics helpers
-def wall_gain(incidence_rad, echo: EchoModel) -> np.ndarray:
+def _diffuse_fraction(echo: EchoModel, diffuse_db=None) -> np.ndarray:
+    """``d = 10^(diffuse_db/10)``: the wall's own level where given (not NaN), else the echo model's."""
+    if diffuse_db is None:
+        return np.asarray(10.0 ** (echo.diffuse_db / 10.0))
+    x = np.asarray(diffuse_db, dtype=np.float64)
+    return 10.0 ** (np.where(np.isnan(x), echo.diffuse_db, x) / 10.0)
+
+
+def wall_gain(incidence_rad, echo: EchoModel, diffuse_db=None) -> np.ndarray:
     """Echo gain of a wall hit at incidence α (rad from its normal), linear power (1 at α = 0):
-    ``(1 − d) exp(−(α/α_s)²) + d cos²α`` with ``d = 10^(diffuse_db/10)``."""
+    ``(1 − d) exp(−(α/α_s)²) + d cos²α`` with ``d = 10^(diffuse_db/10)`` — the wall's own
+    ``diffuse_db`` (broadcast with α; NaN: the echo model's) or ``echo.diffuse_db``."""
     a = np.asarray(incidence_rad, dtype=np.float64)
-    d = 10.0 ** (echo.diffuse_db / 10.0)
+    d = _diffuse_fraction(echo, diffuse_db)
     return (1.0 - d) * np.exp(-(a / math.radians(echo.specular_width_deg)) ** 2) + d * np.cos(a) ** 2
 
 
@@ -1278,7 +1295,7 @@ def axis_first_return(scene: MsisScene, x_world_sonar, bearing_rad, *, sonar_dep
         lvl = np.full(n, np.nan)
         w = kind == 1
         if np.any(w):
-            g = wall_gain(inc[w], echo)
+            g = wall_gain(inc[w], echo, scene.seg_diffuse_db[index[w]])
             with np.errstate(divide="ignore"):
                 lvl[w] = echo.wall_db + scene.seg_reflectivity_db[index[w]] + 10.0 * np.log10(g)
         tg = kind == 2
@@ -1411,9 +1428,9 @@ def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bin
         tail = rho1 - rho0
         dil = np.where(tail > W, W / np.maximum(tail, 1e-300), 1.0)
         w = sub.w_h[jj] * sub.w_v[mm] * lvl * dil
-        add(kk, rho0, rho1 + L_p, w * wall_gain(alpha, echo))
+        add(kk, rho0, rho1 + L_p, w * wall_gain(alpha, echo, scene.seg_diffuse_db[si]))
         if eff.multiples and echo.n_multiples > 0:
-            d = 10.0 ** (echo.diffuse_db / 10.0)
+            d = _diffuse_fraction(echo, scene.seg_diffuse_db[si])
             spec = w * (1.0 - d) * np.exp(-(alpha / math.radians(echo.specular_width_deg)) ** 2)
             for q in range(2, 2 + echo.n_multiples):
                 add(kk, q * rho0, q * rho1 + L_p, spec * 10.0 ** (-(q - 1) * echo.multiple_loss_db / 10.0))
