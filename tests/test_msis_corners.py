@@ -21,8 +21,9 @@ from ulscal.geometry.line2d import (fit_line_2d, fit_line_2d_ransac, intersect_l
                                     line_2d_param_jacobian)
 from ulscal.geometry.se2 import ominus, oplus_point
 from ulscal.msis.beams import Beams, MsisError, SonarInfo
-from ulscal.msis.corners import (CHI2_2DOF_95, PIPELINE_PRESETS, CornerError, build_corner_map, corner_params,
+from ulscal.msis.corners import (CHI2_2DOF_95, MAP_MODEL_SIGMA_M, PIPELINE_PRESETS, CornerError, build_corner_map, corner_params,
                                  detect_corners, detect_scan_corners, match_corners, run_corners, scan_points)
+from ulscal.geometry.se2 import oplus_point_jacobians
 from ulscal.msis.poses import PoseCoverageError, Poses
 from ulscal.msis.segment import (DespikeParams, SegmentError, despike_returns, estimate_thresholds, segment,
                                  segment_params)
@@ -182,6 +183,24 @@ def test_local_maxima_give_several_returns_a_beam_with_a_minimum_separation():
     assert np.allclose(ret.range_m[ret.rank == 0], (near + 0.5) * dr)
     assert np.allclose(ret.range_m[ret.rank == 1], (far[::2] + 0.5) * dr)
     assert len(segment(b, replace(p, max_returns=1))) == n
+
+
+def test_walls_at_about_one_range_in_many_beams_are_still_objects():
+    """A vehicle crossing the pool (0.3 m/s, 12 m a turn) sees walls at 9–11 m in many beams:
+    they swell those rings' upper spread, which must not lift the object threshold above them
+    (the spread is capped by the ring's lower spread, `segment`). Every beam whose axis meets a
+    wall with a detectable echo keeps that wall as its return (measured: 99 %; 71 % with the
+    uncapped spread, the object threshold at 26 dB over the background there)."""
+    from ulscal.sim.msis import msis_preset, simulate_msis
+
+    pre = msis_preset("micron", echo={"diffuse_db": -6.0})           # rough walls: visible at 45°
+    for seed in range(2):
+        res = simulate_msis("pool", pre, revolutions=1, seed=seed, trajectory="line", speed_m_s=0.3)
+        prim = segment(res.beams, "adaptive").primary()
+        wall = (res.hit_kind == 1) & res.detectable & (res.range_true_m > 2.5)
+        got = np.zeros(len(res.beams), bool)
+        got[prim.beam[np.abs(prim.range_m - res.range_true_m[prim.beam]) < 0.3]] = True
+        assert wall.sum() > 300 and got[wall].mean() > 0.95, got[wall].mean()
 
 
 def test_bad_segmentation_settings_and_beams_raise_typed_errors():
@@ -379,6 +398,44 @@ def test_poses_that_do_not_cover_the_scan_raise():
 
 
 # ------------------------------------------------------------------------------------------ map
+def test_pose_covariance_reaches_the_corners_in_the_world():
+    """Poses with a covariance: a corner's world covariance is its measurement's, rotated, plus the
+    pose's at the corner's time through ∂(x ⊕ p)/∂x; without poses (or without covariance) it is
+    the measurement's alone; `Poses.cov_at` interpolates a random walk's linear variance exactly."""
+    t = np.linspace(0.0, 100.0, 11)
+    cov = np.zeros((11, 3, 3))
+    cov[:, 0, 0] = cov[:, 1, 1] = 0.01 * t
+    cov[:, 2, 2] = 1e-4
+    P = Poses(t, np.c_[t * 0.1, np.zeros(11), np.full(11, 0.3)], cov)
+    np.testing.assert_allclose(P.cov_at(np.array([5.0, 37.0]))[:, 0, 0], [0.05, 0.37])
+    C = P.sonar_cov_at(np.array([37.0]), (0.5, 0.0, 0.0))[0]
+    assert C[2, 2] == pytest.approx(1e-4) and C[1, 1] > 0.37            # the mounting's lever arm adds
+    with pytest.raises(PoseCoverageError):
+        P.cov_at(np.array([150.0]))
+    assert Poses(t, np.zeros((11, 3))).cov_at(np.array([1.0])) is None
+    # a scan from a static pose with a known pose covariance
+    res = render(POOL, x_world_sonar0=(0.5, -0.5, 0.2), seed=1)
+    b = res.beams
+    sig = np.diag([0.2 ** 2, 0.1 ** 2, math.radians(2.0) ** 2])
+    poses = Poses(np.array([b.time_s[0] - 1, b.time_s[-1] + 1]), np.tile([0.5, -0.5, 0.2], (2, 1)),
+                  np.stack([sig, sig]))
+    sc = detect_scan_corners(b, "adaptive", poses=poses)
+    cs = sc.corners
+    assert len(cs) >= 3
+    xy, cw, _ = cs.in_world()
+    _, c0, _ = cs.in_world(pose_uncertainty=False)
+    for k in range(len(cs)):
+        Jx, _ = oplus_point_jacobians(np.array([0.5, -0.5, 0.2]), cs.xy_sonar_m[k])
+        np.testing.assert_allclose(cw[k] - c0[k], Jx @ sig @ Jx.T, atol=1e-12)
+        c, sn = math.cos(cs.x_world_frame[2]), math.sin(cs.x_world_frame[2])
+        R = np.array([[c, -sn], [sn, c]])
+        np.testing.assert_allclose(c0[k], R @ cs.cov_m2[k] @ R.T, atol=1e-15)
+    # the sonar-frame covariance is the measurement's, rotated back (static frame: the same)
+    np.testing.assert_allclose(cs.cov_sonar_m2, cs.cov_m2, atol=1e-15)
+    static = detect_scan_corners(b, "adaptive").corners
+    assert np.all(static.pose_cov_world_m2 == 0.0)
+
+
 def test_matching_and_the_corner_map_fuse_repeated_corners():
     a = np.array([[0.0, 0.0], [5.0, 1.0]])
     b = np.array([[5.05, 0.98], [0.02, -0.03], [9.0, 9.0]])
@@ -389,14 +446,20 @@ def test_matching_and_the_corner_map_fuse_repeated_corners():
     ia, _, _ = match_corners(a, ca * 1e-4, b, cb * 1e-4)         # tiny covariances: gated out
     assert ia.size == 0
     # three turns of the same pool from the same place: four landmarks, each seen three times,
-    # fused to a smaller covariance than any single observation
+    # fused to a smaller covariance than any single observation (each with the map's model noise)
     sets = [detect_scan_corners(render(POOL, x_world_sonar0=(0.5, -0.5, 0.2), seed=s).beams, "adaptive").corners
             for s in range(3)]
     m = build_corner_map(sets)
     assert len(m) == 4 and np.all(m.n_seen == 3) and all(s == (0, 1, 2) for s in m.scans)
+    q = 2 * MAP_MODEL_SIGMA_M ** 2
     for i in range(4):
         single = min(np.trace(cs.cov_m2[list(m.observation_landmark[s]).index(i)]) for s, cs in enumerate(sets))
-        assert np.trace(m.cov_m2[i]) < single
+        assert np.trace(m.cov_m2[i]) < single + q
+        assert np.trace(m.cov_m2[i]) > q / 3 - 1e-12           # never below what revisits show
+    m0 = build_corner_map(sets, model_sigma_m=0.0)              # without it: the observations' own
+    for i in range(4):
+        single = min(np.trace(cs.cov_m2[list(m0.observation_landmark[s]).index(i)]) for s, cs in enumerate(sets))
+        assert np.trace(m0.cov_m2[i]) < single
 
 
 # ------------------------------------------------------------------------------------------ real data

@@ -81,7 +81,7 @@ import numpy as np
 
 from ulscal.geometry.line2d import intersect_lines_2d
 from ulscal.geometry.polar import cartesian_from_polar, polar_jacobian
-from ulscal.geometry.se2 import ominus, oplus_point, wrap_angle
+from ulscal.geometry.se2 import ominus, oplus, oplus_point, oplus_point_jacobians, wrap_angle
 from ulscal.msis.beams import Beams, MsisError, split_revolutions
 from ulscal.msis.image import beam_poses_in_frame
 from ulscal.msis.segment import (DespikeParams, Despiked, Returns, SegmentParams, despike_returns, segment,
@@ -166,6 +166,9 @@ class ScanPoints:
         Continuous runs of the sequence (from the despiking; all 0 when not despiked).
     max_range_m : float
         The farthest bin's range, m (a corner beyond it is an extrapolation, not an observation).
+    sonar_pose_cov_world : (N_beams, 3, 3) float64 or None
+        Covariance of each beam's sonar pose in the world (`Poses.sonar_cov_at`), when the poses
+        have one: what the world position of a corner seen by that beam inherits.
     """
 
     p_frame_m: np.ndarray
@@ -189,6 +192,7 @@ class ScanPoints:
     sigma_bearing_rad: float
     run_id: np.ndarray
     max_range_m: float = math.inf
+    sonar_pose_cov_world: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.beam.size)
@@ -271,7 +275,8 @@ def scan_points(beams: Beams, returns: Returns, *, poses=None, x_vehicle_sonar=(
                       time_frame_s=float(t_c), static=poses is None, closed=bool(closed), n_beams=len(beams),
                       bin_length_m=float(returns.bin_length_m), step_rad=step, beamwidth_rad=beta,
                       sigma_range_m=sr, sigma_bearing_rad=sa, run_id=rid,
-                      max_range_m=float(np.max(beams.n_bins * beams.bin_length_m)))
+                      max_range_m=float(np.max(beams.n_bins * beams.bin_length_m)),
+                      sonar_pose_cov_world=None if poses is None else poses.sonar_cov_at(beams.time_s, x_vehicle_sonar))
 
 
 # ------------------------------------------------------------------------------------------ detector
@@ -325,7 +330,7 @@ class CornerParams:
     min_angle_deg: float = 70.0
     max_angle_deg: float = 120.0
     max_dis_m: float | None = None
-    candidate_margin_deg: float = 10.0
+    candidate_margin_deg: float = 20.0
     side_points: int = 14
     min_side_inliers: int = 6
     ransac_k: float = 2.5
@@ -395,8 +400,14 @@ class CornerSet:
         That beam's index in the scan.
     xy_sonar_m : (K, 2) float64
         The corner in the sonar frame at ``time_s``, m.
+    cov_sonar_m2 : (K, 2, 2) float64
+        ``cov_m2`` in that sonar frame: the measurement covariance an EKF-SLAM update takes.
     walls_m : (K, 2, 2, 2) float64
         For drawing: per corner, per wall, the segment ``[corner, far end of its inliers]``.
+    pose_cov_world_m2 : (K, 2, 2) float64
+        What the uncertainty of the sonar's pose at ``time_s`` adds to the corner's covariance in
+        the world (``J_x Σ_x J_xᵀ``, `Poses.sonar_cov_at`); zeros when static or when the poses
+        carry no covariance. ``cov_m2`` is the measurement's own (relative to its frame).
     frame : str
         ``"sonar"`` or ``"scan"`` (`ScanPoints.frame`).
     x_world_frame : (3,) float64
@@ -419,7 +430,9 @@ class CornerSet:
     time_s: np.ndarray
     beam: np.ndarray
     xy_sonar_m: np.ndarray
+    cov_sonar_m2: np.ndarray
     walls_m: np.ndarray
+    pose_cov_world_m2: np.ndarray
     frame: str
     x_world_frame: np.ndarray
     static: bool
@@ -428,7 +441,7 @@ class CornerSet:
     why: str = ""
 
     _COLUMNS = ("xy_m", "cov_m2", "angle_rad", "orientation_rad", "convex", "support", "score", "time_s", "beam",
-                "xy_sonar_m", "walls_m")
+                "xy_sonar_m", "cov_sonar_m2", "walls_m", "pose_cov_world_m2")
 
     def __len__(self) -> int:
         return int(self.xy_m.shape[0])
@@ -436,22 +449,27 @@ class CornerSet:
     def select(self, idx) -> "CornerSet":
         return replace(self, **{c: getattr(self, c)[idx] for c in self._COLUMNS})
 
-    def in_world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def in_world(self, *, pose_uncertainty: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(xy_world_m (K, 2), cov_world_m2 (K, 2, 2), orientation_world_rad (K,))``: the corners
-        placed by ``x_world_frame`` (the same as the frame's when static). Pose uncertainty is not
-        included."""
+        placed by ``x_world_frame`` (the same as the frame's when static); the covariance is the
+        measurement's, rotated into the world, plus (``pose_uncertainty``) what the pose of the
+        sonar at each corner's time adds (`pose_cov_world_m2`)."""
         x = self.x_world_frame
         c, s = math.cos(x[2]), math.sin(x[2])
         R = np.array([[c, -s], [s, c]])
         xy = oplus_point(x, self.xy_m) if len(self) else np.zeros((0, 2))
-        return xy, R @ self.cov_m2 @ R.T, wrap_angle(self.orientation_rad + x[2])
+        cov = R @ self.cov_m2 @ R.T
+        if pose_uncertainty:
+            cov = cov + self.pose_cov_world_m2
+        return xy, cov, wrap_angle(self.orientation_rad + x[2])
 
     @classmethod
     def empty(cls, pts: ScanPoints, mode: str, why: str, n_candidates: int = 0) -> "CornerSet":
         z = np.zeros(0)
         return cls(xy_m=np.zeros((0, 2)), cov_m2=np.zeros((0, 2, 2)), angle_rad=z, orientation_rad=z,
                    convex=np.zeros(0, bool), support=np.zeros(0, np.int64), score=z, time_s=z,
-                   beam=np.zeros(0, np.int64), xy_sonar_m=np.zeros((0, 2)), walls_m=np.zeros((0, 2, 2, 2)),
+                   beam=np.zeros(0, np.int64), xy_sonar_m=np.zeros((0, 2)), cov_sonar_m2=np.zeros((0, 2, 2)),
+                   walls_m=np.zeros((0, 2, 2, 2)), pose_cov_world_m2=np.zeros((0, 2, 2)),
                    frame=pts.frame, x_world_frame=pts.x_world_frame, static=pts.static, mode=mode,
                    n_candidates=n_candidates, why=why)
 
@@ -535,13 +553,24 @@ def _finish(pts, xy, cov, angle, orient, support, score, seq_idx, walls, mode, n
     """A CornerSet from per-corner arrays (seq_idx: the centre points in the sequence)."""
     xs = pts.x_frame_sonar[seq_idx]
     xy_sonar = oplus_point(ominus(xs), xy) if len(seq_idx) else np.zeros((0, 2))
+    cs_, sn_ = np.cos(xs[:, 2]), np.sin(xs[:, 2])
+    R_fs = np.stack([np.stack([cs_, -sn_], -1), np.stack([sn_, cs_], -1)], -2)        # sonar -> frame
+    cov_sonar = np.swapaxes(R_fs, -1, -2) @ np.asarray(cov, float).reshape(-1, 2, 2) @ R_fs
+    pose_cov = np.zeros((len(seq_idx), 2, 2))
+    if pts.sonar_pose_cov_world is not None and len(seq_idx):
+        # the corner in the world is x_world_sonar(t_k) ⊕ xy_sonar: the pose's part, J_x Σ_x J_xᵀ
+        Jx, _ = oplus_point_jacobians(oplus(pts.x_world_frame, xs), xy_sonar)
+        C = pts.sonar_pose_cov_world[pts.beam[seq_idx]]
+        pose_cov = Jx @ C @ np.swapaxes(Jx, -1, -2)
     o = xs[:, :2]
     bis = np.stack([np.cos(orient), np.sin(orient)], -1)
     convex = np.einsum("ki,ki->k", bis, o - xy) < 0   # the sonar is not between the walls
     return CornerSet(xy_m=np.asarray(xy, float), cov_m2=np.asarray(cov, float), angle_rad=np.asarray(angle, float),
                      orientation_rad=wrap_angle(orient), convex=convex, support=np.asarray(support, np.int64),
                      score=np.asarray(score, float), time_s=pts.time_s[seq_idx], beam=pts.beam[seq_idx],
-                     xy_sonar_m=xy_sonar, walls_m=np.asarray(walls, float), frame=pts.frame,
+                     xy_sonar_m=xy_sonar, cov_sonar_m2=cov_sonar, walls_m=np.asarray(walls, float),
+                     pose_cov_world_m2=pose_cov,
+                     frame=pts.frame,
                      x_world_frame=pts.x_world_frame, static=pts.static, mode=mode, n_candidates=int(n_cand))
 
 
@@ -1077,13 +1106,26 @@ def match_corners(xy_a, cov_a, xy_b, cov_b, *, max_distance_m: float = 0.5, gate
     return ia[good].astype(np.int64), ib[good].astype(np.int64), dist[ia[good], ib[good]]
 
 
-def build_corner_map(corner_sets, *, max_distance_m: float = 0.5, gate_chi2: float = CHI2_2DOF_99) -> CornerMap:
+#: 1-σ of a corner's position from one revolution to the next beyond its covariance (per axis, m):
+#: real corners are not the intersection of two perfect lines (rounded edges, a wall seen near
+#: grazing in one turn and not the next). The real MiniKing basin's two turns place its corners
+#: 0.28 and 0.32 m apart at 6.5 m where their covariances give 5–7 cm (docs/msis_corners.md §6).
+MAP_MODEL_SIGMA_M = 0.15
+
+
+def build_corner_map(corner_sets, *, max_distance_m: float = 0.5, gate_chi2: float = CHI2_2DOF_99,
+                     model_sigma_m: float = MAP_MODEL_SIGMA_M) -> CornerMap:
     """Landmarks from the corners of successive scans (module doc).
 
     Parameters
     ----------
     corner_sets : sequence of CornerSet
         One per scan, in order; placed in the world by `CornerSet.in_world`.
+    max_distance_m, gate_chi2 : float
+        Association: within this distance, and this squared Mahalanobis distance.
+    model_sigma_m : float
+        Added (as ``σ² I``) to every observation's covariance for the association and the fusion
+        (`MAP_MODEL_SIGMA_M`): a landmark's covariance does not shrink below what revisits show.
 
     Returns
     -------
@@ -1091,8 +1133,10 @@ def build_corner_map(corner_sets, *, max_distance_m: float = 0.5, gate_chi2: flo
     """
     xy, cov, ang, seen = [], [], [], []
     obs = []
+    q = float(model_sigma_m) ** 2 * np.eye(2)
     for s, cs in enumerate(corner_sets):
         cxy, ccov, _ = cs.in_world()
+        ccov = ccov + q
         lid = np.full(len(cs), -1, np.int64)
         if xy and len(cs):
             ia, ib, _ = match_corners(np.array(xy), np.array(cov), cxy, ccov, max_distance_m=max_distance_m,

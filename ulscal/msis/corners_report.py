@@ -8,14 +8,18 @@
      "preset": ..., "recording": ..., "mode": "continuous" | "sector",
      "corners": [{"revolution": k, "time": s, "x": m, "y": m, "covariance": [[m², m²], [m², m²]],
                   "angle_deg": ..., "orientation_deg": ..., "support": n, "score": ...,
-                  "kind": "concave" | "convex", "landmark": l, "x_sonar": m, "y_sonar": m}, ...],
+                  "kind": "concave" | "convex", "landmark": l, "x_sonar": m, "y_sonar": m,
+                  "covariance_sonar": [[m², m²], [m², m²]]}, ...],
      "scans": [{"revolution": k, "beams": [start, stop], "time": s, "returns": n, "points": n,
                 "corners": n, "why": "...", "segmentation": {...}, "despike": {...}}, ...],
      "map": {"landmarks": [{"x", "y", "covariance", "angle_deg", "n_seen", "revolutions"}, ...]},
      "repeatability": {...}}
 
 ``x, y`` are in ``frame``: the sonar's (static vehicle, the same for every revolution) or the world
-(with poses); ``x_sonar, y_sonar`` in the sonar frame at the corner's ``time``. ``revolution`` is the
+(with poses); ``covariance`` is theirs — with poses that carry a covariance, the uncertainty of the
+sonar's pose at the corner's ``time`` included; ``x_sonar, y_sonar`` and ``covariance_sonar`` are
+the measurement in the sonar frame at the corner's ``time`` (what an EKF-SLAM update takes, the
+pose's uncertainty not included). ``revolution`` is the
 scan's index among the recording's full turns (sector scans: sweeps), as ``--revolution`` counts
 them; with ``--all``, among all its scans, partial ones included. Matplotlib is imported only by
 `save_corners_png` (nothing below imports this module).
@@ -56,6 +60,8 @@ def corners_document(run: CornerRun, *, recording: str = "", extra: dict | None 
                 "support": int(cs.support[k]), "score": _f(cs.score[k], 4),
                 "kind": "convex" if cs.convex[k] else "concave", "landmark": int(lids[k]),
                 "x_sonar": _f(cs.xy_sonar_m[k, 0]), "y_sonar": _f(cs.xy_sonar_m[k, 1]),
+                "covariance_sonar": [[_f(cs.cov_sonar_m2[k, 0, 0], 9), _f(cs.cov_sonar_m2[k, 0, 1], 9)],
+                                     [_f(cs.cov_sonar_m2[k, 1, 0], 9), _f(cs.cov_sonar_m2[k, 1, 1], 9)]],
             })
         scans.append({
             "revolution": int(sc.index), "beams": [int(sc.beams.start), int(sc.beams.stop)],

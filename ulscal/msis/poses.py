@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ulscal.geometry.se2 import oplus, wrap_angle
+from ulscal.geometry.se2 import oplus, oplus_jacobians, wrap_angle
 from ulscal.msis.beams import MsisError
 
 __all__ = ["PoseError", "PoseCoverageError", "Poses", "read_poses_csv", "write_poses_csv"]
@@ -115,6 +115,36 @@ class Poses:
     def sonar_at(self, t_s, x_vehicle_sonar=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Sonar poses ``x_world_sonar = x_world_vehicle(t) ⊕ x_vehicle_sonar``, (..., 3)."""
         return oplus(self.at(t_s), np.asarray(x_vehicle_sonar, dtype=np.float64))
+
+    def cov_at(self, t_s) -> np.ndarray | None:
+        """Covariances of ``x_world_vehicle`` (..., 3, 3) at times ``t_s``, linearly interpolated
+        between the samples (exact for a random walk's linearly growing variance); None when the
+        series has none.
+
+        Raises
+        ------
+        PoseCoverageError
+            If some time lies outside the series.
+        """
+        if self.cov is None:
+            return None
+        t = np.asarray(t_s, dtype=np.float64)
+        self.at(t)                                            # the same coverage check
+        if len(self) == 1:
+            return np.broadcast_to(self.cov[0], t.shape + (3, 3)).copy()
+        tc = np.clip(t, self.time_s[0], self.time_s[-1])
+        k = np.clip(np.searchsorted(self.time_s, tc, side="right") - 1, 0, len(self) - 2)
+        w = ((tc - self.time_s[k]) / (self.time_s[k + 1] - self.time_s[k]))[..., None, None]
+        return (1.0 - w) * self.cov[k] + w * self.cov[k + 1]
+
+    def sonar_cov_at(self, t_s, x_vehicle_sonar=(0.0, 0.0, 0.0)) -> np.ndarray | None:
+        """Covariances (..., 3, 3) of the sonar poses `sonar_at` gives: the vehicle's through
+        ``∂(x ⊕ x_vehicle_sonar)/∂x`` (the mounting taken as exact); None without covariances."""
+        c = self.cov_at(t_s)
+        if c is None:
+            return None
+        J1, _ = oplus_jacobians(self.at(t_s), np.asarray(x_vehicle_sonar, dtype=np.float64))
+        return J1 @ c @ np.swapaxes(J1, -1, -2)
 
 
 def read_poses_csv(path) -> Poses:

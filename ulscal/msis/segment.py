@@ -22,7 +22,11 @@ the bins beyond 2 m. The default preset ``"adaptive"`` follows the data (docs/ms
 - **Spread** ``s_i``: over the beams, the 84.13th percentile minus the median of the excess
   ``z = dB − L`` in ring ``i`` (one σ for Gaussian noise; it measures the tail the thresholds cut
   whatever the noise's shape — the dB of Rayleigh noise has a long lower tail of fades and a short
-  upper one — and ignores up to 16 % of beams that see an object in the ring), opened along range,
+  upper one — and ignores up to 16 % of beams that see an object in the ring), at most twice ``c``
+  times the ring's lower spread (median − 15.87th percentile), ``c`` the median ratio of the upper
+  to the lower spread over the rings (the background's own asymmetry): objects that fill more of a
+  ring's beams — walls at about one range from a vehicle crossing a pool — swell its upper tail,
+  not its lower, and would otherwise lift the threshold above themselves; opened along range,
   floored at ``sigma_floor_db`` (two counts).
 - **Thresholds.** noise: ``z ≥ med_i(z) + k_noise s_i``; object: ``z ≥ med_i(z) + max(k_object s_i,
   min_excess_db)``.
@@ -463,12 +467,28 @@ def _local_level(db: np.ndarray, block: int) -> np.ndarray:
 
 
 def _ring_median_and_spread(x: np.ndarray):
-    """Median and upper spread (84.13th percentile − median) of each column of ``x`` (N, B)."""
+    """Median, upper spread (84.13th percentile − median) and lower spread (median − 15.87th
+    percentile) of each column of ``x`` (N, B)."""
     n = x.shape[0]
-    k = sorted({(n - 1) // 2, n // 2, int(math.floor(UPPER_QUANTILE * (n - 1)))})
+    ku, kl = int(math.floor(UPPER_QUANTILE * (n - 1))), int(math.ceil((1.0 - UPPER_QUANTILE) * (n - 1)))
+    k = sorted({(n - 1) // 2, n // 2, ku, kl})
     part = np.partition(np.ascontiguousarray(x.T), k, axis=1)
     med = 0.5 * (part[:, (n - 1) // 2] + part[:, n // 2])
-    return med, part[:, int(math.floor(UPPER_QUANTILE * (n - 1)))] - med
+    return med, part[:, ku] - med, med - part[:, kl]
+
+
+def _capped_spread(upper: np.ndarray, lower: np.ndarray, far: np.ndarray) -> tuple[np.ndarray, float]:
+    """The upper spread of each ring, at most ``2c`` times its lower spread, ``c`` the median
+    ratio of the two over the rings beyond the gate (the background's own asymmetry: log-speckle
+    is skewed). Where objects fill many beams of a ring — walls at about one range from a vehicle
+    crossing a pool — they swell the upper tail, not the lower: the cap keeps the threshold at the
+    background's (the factor 2 leaves a ring its own spread unless objects at least double it).
+    Returns ``(spread, c)``."""
+    ok = far & np.isfinite(upper) & np.isfinite(lower) & (lower > 0)
+    if not ok.any():
+        return upper, math.nan
+    c = float(np.median(upper[ok] / lower[ok]))
+    return np.where(np.isfinite(lower) & (lower > 0), np.minimum(upper, 2.0 * c * lower), upper), c
 
 
 def estimate_thresholds(beams: Beams, params: SegmentParams | str = "adaptive", *, _db=None) -> Thresholds:
@@ -527,18 +547,22 @@ def estimate_thresholds(beams: Beams, params: SegmentParams | str = "adaptive", 
                         "that is higher (echoes every beam sees at one range: the surface, clutter beyond a round "
                         "tank's wall)")
             level = level.astype(np.float32)
+        c_asym = math.nan
         if level.ndim == 1:
             z_med, z_spread = np.zeros(B), ring_spread + (ring_med - level)
-        elif valid.all():
-            z_med, z_spread = _ring_median_and_spread(np.subtract(db, level, dtype=np.float32))
         else:
-            import warnings
+            if valid.all():
+                z_med, z_up, z_lo = _ring_median_and_spread(np.subtract(db, level, dtype=np.float32))
+            else:
+                import warnings
 
-            z = np.where(valid, db - level, np.nan)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                z_med = np.nanmedian(z, axis=0)
-                z_spread = np.nanquantile(z, UPPER_QUANTILE, axis=0, method="lower") - z_med
+                z = np.where(valid, db - level, np.nan)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    z_med = np.nanmedian(z, axis=0)
+                    z_up = np.nanquantile(z, UPPER_QUANTILE, axis=0, method="lower") - z_med
+                    z_lo = z_med - np.nanquantile(z, 1.0 - UPPER_QUANTILE, axis=0, method="higher")
+            z_spread, c_asym = _capped_spread(z_up, z_lo, far)
         sp = np.maximum(_opening(np.where(far, z_spread, np.nan), width), floor)
         sp = np.where(far, sp, floor)
         z_med = np.where(np.isfinite(z_med), z_med, 0.0)
@@ -546,7 +570,8 @@ def estimate_thresholds(beams: Beams, params: SegmentParams | str = "adaptive", 
         obj_x = z_med + np.maximum(p.k_object * sp, p.min_excess_db)
         bgname = p.background
         why = (f"adaptive thresholds (preset {p.preset}) from the {len(beams)} beams given: {how}; upper spread of "
-               f"the excess over it per ring = 84th percentile − median over the beams (floor {floor:.2f} dB), opened "
+               f"the excess over it per ring = 84th percentile − median over the beams, at most {2 * c_asym:.2f} × "
+               f"its lower spread (floor {floor:.2f} dB), opened "
                f"over {width * dr:.2f} m; noise = level + {p.k_noise:g}·spread, object = level + max({p.k_object:g}·"
                f"spread, {p.min_excess_db:g} dB); {gate_why}")
     consider = valid[:, far]
