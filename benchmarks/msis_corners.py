@@ -8,8 +8,9 @@ Prints one JSON document. Usage::
 Scoring (the simulator's exact scene truth; docs/msis_corners.md §6):
 
 - a true corner is *in view* of a turn when it lies within the head's range (less 0.5 m) of the
-  sonar at the turn's central time with nothing in the way; it is *observable* when, besides, both
-  its walls meet the beam at ≤ 60° there (the simulator's walls return −21 dB at 60°, §4 of
+  sonar with nothing in the way, the sonar where it was at the ping whose beam swept the corner
+  (a moving vehicle crosses most of the pool in a turn); it is *observable* when, besides, both
+  its walls meet that beam at ≤ 60° (the simulator's walls return −21 dB at 60°, §4 of
   docs/msis_simulator.md: beyond, the wall near the corner sinks into the seabed wash);
 - a detection matches the nearest true corner within 0.3 m (one detection a corner); recall =
   matched / true corners of the 70–120° band (in view, observable); a detection farther than
@@ -26,6 +27,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,7 @@ from _timing import best_time  # noqa: E402  (sets one thread per process)
 
 from ulscal.geometry.se2 import oplus_point  # noqa: E402
 from ulscal.msis.corners import detect_scan_corners, run_corners  # noqa: E402
+from ulscal.msis.dead_reckoning import dead_reckoning_from_log  # noqa: E402
 from ulscal.msis.rosbag import read_bag  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,6 +91,47 @@ def _in_sight(o, T, segs) -> np.ndarray:
     return out
 
 
+def _seen_from(res, T) -> np.ndarray:
+    """(C, 2) true sonar position at the ping whose beam pointed nearest each corner T (C, 2)."""
+    xw = res.x_world_sonar
+    heading = xw[:, 2] + res.beams.bearing_rad
+    out = np.zeros((len(T), 2))
+    for j, t in enumerate(T):
+        ang = np.arctan2(t[1] - xw[:, 1], t[0] - xw[:, 0])
+        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (ang - heading))))))
+        out[j] = xw[k, :2]
+    return out
+
+
+def _static_reference(res, pool, seed: int) -> tuple[int, int]:
+    """Like for like: each corner in view of a moving turn, looked for in a *stationary* turn at
+    the true vehicle pose of the ping that swept it. Returns ``(found within 0.3 m, in view)``."""
+    from ulscal.sim.msis import Trajectory, simulate_msis
+
+    truth = res.scene.truth_dict()["corners"]
+    T = np.array([t["xy_world_m"] for t in truth]).reshape(-1, 2)
+    A = np.array([t["angle_deg"] for t in truth])
+    xw = res.x_world_sonar
+    heading = xw[:, 2] + res.beams.bearing_rad
+    segs = _segments(res)
+    found = view = 0
+    for j, t in enumerate(T):
+        ang = np.arctan2(t[1] - xw[:, 1], t[0] - xw[:, 0])
+        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (ang - heading))))))
+        o = xw[k, :2]
+        if not (BAND[0] <= A[j] <= BAND[1] and np.hypot(*(t - o)) < res.beams.range_m[0] - 0.5
+                and _in_sight(o, T[j:j + 1], segs)[0]):
+            continue
+        view += 1
+        xv = res.poses_true.at(res.beams.time_s[k:k + 1])[0]
+        st = simulate_msis(pool, res.preset, revolutions=1, seed=seed, trajectory=Trajectory.static(xv))
+        cs = detect_scan_corners(st.beams, "adaptive", closed=True).corners
+        if len(cs):
+            xy = oplus_point(st.x_world_sonar[0], cs.xy_m)
+            found += int(np.min(np.hypot(*(xy - t).T)) < 0.3)
+    return found, view
+
+
 def _incidence_deg(o, T, truth) -> np.ndarray:
     """The larger incidence of a corner's two walls for a beam from o, degrees."""
     out = []
@@ -116,15 +160,20 @@ class Tally:
         c, s = math.cos(xw[2]), math.sin(xw[2])
         R = np.array([[c, -s], [s, c]])
         xy = oplus_point(xw, cs.xy_m) if len(cs) else np.zeros((0, 2))
-        cov = R @ cs.cov_m2 @ R.T
+        cov = R @ cs.cov_m2 @ R.T + cs.pose_cov_world_m2      # the poses' uncertainty too (zero: static)
         truth = res.scene.truth_dict()["corners"]
         T = np.array([t["xy_world_m"] for t in truth]).reshape(-1, 2)
         A = np.array([t["angle_deg"] for t in truth])
-        o = res.x_world_sonar[i, :2]
-        rng = np.hypot(*(T - o).T) if len(T) else np.zeros(0)
+        # each corner as the beam that swept it saw it: the true sonar position at that ping
+        # (one position for a static sonar; a moving one has crossed the pool by the turn's end)
+        O = _seen_from(res, T)
+        segs = _segments(res)
+        rng = np.hypot(*(T - O).T) if len(T) else np.zeros(0)
         inband = (A >= BAND[0]) & (A <= BAND[1])
-        view = inband & (rng < res.beams.range_m[0] - 0.5) & _in_sight(o, T, _segments(res))
-        obs = view & (_incidence_deg(o, T, truth) <= 60.0)
+        sight = np.array([_in_sight(O[j], T[j:j + 1], segs)[0] for j in range(len(T))], bool)
+        inc = np.array([_incidence_deg(O[j], T[j:j + 1], truth[j:j + 1])[0] for j in range(len(T))])
+        view = inband & (rng < res.beams.range_m[0] - 0.5) & sight
+        obs = view & (inc <= 60.0)
         self.in_view += int(view.sum())
         self.observable += int(obs.sum())
         used = set()
@@ -184,6 +233,18 @@ def acceptance(seeds: int, moving_seeds: int, harbour_seeds: int) -> dict:
             tally.add(res, detect_scan_corners(res.beams, pre, closed=True))
     out["pool_stationary_micron"] = {pre: t.table() for pre, t in tallies.items()}
     out["pool_stationary_micron"]["start_pose"] = list(pool.start_x_world_vehicle)
+    # the same turns with rougher walls than the scene's tiles (the echo model's mirror-like
+    # default, diffuse −15 dB, after seed 000's "very little or no signal from the walls further
+    # away"): how the figures depend on the wall model
+    sens = {}
+    for ddb in (-10.0, -6.0):
+        scene = replace(pool, seg_diffuse_db=np.full_like(pool.seg_diffuse_db, ddb))
+        t = Tally()
+        for seed in range(seeds):
+            res = simulate_msis(scene, "micron", revolutions=1, seed=seed)
+            t.add(res, detect_scan_corners(res.beams, "adaptive", closed=True))
+        sens[f"walls_diffuse_{ddb:+.0f}_db"] = t.table()
+    out["pool_stationary_micron_wall_model"] = sens
     # the same at random stationary poses in the pool (corners seen from the middle are at 45°)
     tallies = {"adaptive": Tally(), "paper": Tally()}
     for seed in range(seeds // 2):
@@ -193,19 +254,36 @@ def acceptance(seeds: int, moving_seeds: int, harbour_seeds: int) -> dict:
         for pre, tally in tallies.items():
             tally.add(res, detect_scan_corners(res.beams, pre, closed=True))
     out["pool_stationary_micron_random_poses"] = {pre: t.table() for pre, t in tallies.items()}
-    # moving at 0.3 m/s along the start heading, 40 s a turn (12 m): no poses, dead reckoning, truth
-    tallies = {"not_compensated": Tally(), "dead_reckoning": Tally(), "true_poses": Tally(),
-               "paper_dead_reckoning": Tally()}
-    for seed in range(moving_seeds):
-        res = simulate_msis(pool, "micron", revolutions=1, seed=seed, trajectory="line", speed_m_s=0.3)
-        xvs = res.x_vehicle_sonar
-        tallies["not_compensated"].add(res, detect_scan_corners(res.beams, "adaptive", closed=True))
-        for name, pre, poses in (("dead_reckoning", "adaptive", res.poses_dr), ("true_poses", "adaptive", res.poses_true),
-                                 ("paper_dead_reckoning", "paper", res.poses_dr)):
-            sc = detect_scan_corners(res.beams, pre, poses=poses, x_vehicle_sonar=xvs, closed=True)
-            # the output frame as the poses place it (dead reckoning's error included)
-            tallies[name].add(res, sc, frame_pose=sc.points.x_world_frame)
-    out["pool_moving_0p3_m_s_micron"] = {k: t.table() for k, t in tallies.items()}
+    # moving at 0.3 m/s, 40 s a turn (12 m): along the start heading across the pool, and the
+    # scene's lawnmower (with turns); no poses, dead reckoning (its covariance in the corners'),
+    # the true poses
+    rough = replace(pool, seg_diffuse_db=np.full_like(pool.seg_diffuse_db, -6.0))
+    for traj, scene, tag in (("line", pool, ""), ("lawnmower", pool, ""), ("lawnmower", rough, "_walls_diffuse_-6_db")):
+        tallies = {"not_compensated": Tally(), "dead_reckoning": Tally(), "true_poses": Tally(),
+                   "paper_dead_reckoning": Tally()}
+        ref_found = ref_view = 0
+        for seed in range(moving_seeds):
+            res = simulate_msis(scene, "micron", revolutions=1, seed=seed, trajectory=traj, speed_m_s=0.3)
+            f, v = _static_reference(res, scene, seed)
+            ref_found, ref_view = ref_found + f, ref_view + v
+            xvs = res.x_vehicle_sonar
+            tallies["not_compensated"].add(res, detect_scan_corners(res.beams, "adaptive", closed=True))
+            # dead reckoning as a user has it: the EKF of the DVL/compass log (`ulscal.msis.
+            # dead_reckoning`), whose covariance carries the sensors' biases (the simulator's own
+            # integration, `poses_dr`, leaves them out)
+            dr = dead_reckoning_from_log(res.dvl, xy0_m=res.poses_true.x_world_vehicle[0, :2]).poses()
+            for name, pre, poses in (("dead_reckoning", "adaptive", dr),
+                                     ("true_poses", "adaptive", res.poses_true),
+                                     ("paper_dead_reckoning", "paper", dr)):
+                sc = detect_scan_corners(res.beams, pre, poses=poses, x_vehicle_sonar=xvs, closed=True)
+                # the output frame as the poses place it (dead reckoning's error included)
+                tallies[name].add(res, sc, frame_pose=sc.points.x_world_frame)
+        key = f"pool_moving_0p3_m_s_micron_{traj}{tag}"
+        out[key] = {k: t.table() for k, t in tallies.items()}
+        out[key]["stationary_at_the_same_poses"] = {
+            "recall_in_view": ref_found / ref_view if ref_view else None, "corners_in_view": ref_view,
+            "what": "each corner in view of a moving turn looked for in a stationary turn at the true pose of "
+                    "the ping that swept it (the same geometry without the motion)"}
     # harbour: corners of 28–169°, concave and convex; the Ictineu head of seed 001
     tallies = {"adaptive": Tally(), "paper": Tally()}
     for seed in range(harbour_seeds):
