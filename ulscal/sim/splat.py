@@ -38,6 +38,14 @@ def _axis_weights(c: np.ndarray, sigma: np.ndarray, K: int):
     return base, np.diff(cdf, axis=1)
 
 
+def _samples(shape_hw, q_px, weight, sigma_px):
+    """``(H, W, q (N, 2), weight (N,), sigma (N,))`` of a splat's arguments, broadcast."""
+    q = as_vectors(q_px, 2, "q_px").reshape(-1, 2)
+    n = q.shape[0]
+    return (int(shape_hw[0]), int(shape_hw[1]), q, np.broadcast_to(np.asarray(weight, dtype=np.float64), (n,)),
+            np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,)))
+
+
 def splat(shape_hw, q_px, weight, sigma_px, *, out: np.ndarray | None = None, nsigma: float = 5.0) -> np.ndarray:
     """Accumulate Gaussian footprints of samples into an image.
 
@@ -60,11 +68,7 @@ def splat(shape_hw, q_px, weight, sigma_px, *, out: np.ndarray | None = None, ns
     -------
     image : ndarray, shape (H, W), float64
     """
-    H, W = int(shape_hw[0]), int(shape_hw[1])
-    q = as_vectors(q_px, 2, "q_px").reshape(-1, 2)
-    n = q.shape[0]
-    w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (n,))
-    s = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,))
+    H, W, q, w, s = _samples(shape_hw, q_px, weight, sigma_px)
     if np.any(s <= 0):
         raise ValueError("sigma_px must be > 0")
     img = np.zeros((H, W)) if out is None else out
@@ -153,11 +157,7 @@ def splat_smooth(shape_hw, q_px, weight, sigma_px, *, classes_per_octave: int = 
     -------
     image : ndarray, shape (H, W), float64
     """
-    H, W = int(shape_hw[0]), int(shape_hw[1])
-    q = as_vectors(q_px, 2, "q_px").reshape(-1, 2)
-    n = q.shape[0]
-    w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (n,))
-    s = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,))
+    H, W, q, w, s = _samples(shape_hw, q_px, weight, sigma_px)
     if np.any(s < 0.5):
         raise ValueError("sigma_px must be >= 0.5 px (narrower footprints: use splat)")
     out = np.zeros((H, W))
