@@ -201,6 +201,29 @@ def test_scan_folder_conversion_writes_the_sidecar_too(scan, tmp_path):
     assert meta["source"] == str(folder.resolve()) and meta["water"]["temperature_c"] == 12.0
 
 
+def test_a_frame_of_another_size_in_a_scan_folder_is_refused(scan, tmp_path, capsys):
+    """Issue 20 item 7: an odd-sized frame was triangulated with the calibration of another size
+    (bogus points at 6 m); it is refused naming the frame and both sizes, and nothing is written."""
+    import cv2
+
+    folder = tmp_path / "simscan"
+    assert main(["sim", "scan", "--scene", "wall:1.0:15", "--sector-deg", "-1", "1", "--step-deg", "1",
+                 "--out", str(folder)]) == 0
+    frames = json.loads((folder / "manifest.json").read_text())["frames"]
+    victim = folder / next(f["file"] for f in frames if f["laser_on"])
+    img = cv2.imread(str(victim), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(victim), img[:-2, :-6])                          # 746 × 580
+    out = tmp_path / "scan.ply"
+    capsys.readouterr()
+    assert main(["convert", str(folder), "--cal", str(scan["cal_path"]), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert victim.name in err and "746×580" in err and "752×582" in err and "Traceback" not in err
+    assert not out.exists() and not cloud_meta_path(out).exists()
+    cv2.imwrite(str(victim), np.dstack([img, img, img]))               # a colour frame of the right size
+    assert main(["convert", str(folder), "--cal", str(scan["cal_path"]), "--out", str(out), "--no-progress"]) == 2
+    assert "3 channels" in capsys.readouterr().err and not out.exists()
+
+
 def test_chunked_ply_writer_reads_back_like_open3d_writes(tmp_path):
     from ulscal.io.clouds import CloudFormatError, write_cloud, write_cloud_chunks
 

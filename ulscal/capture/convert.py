@@ -290,11 +290,18 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
     profiles, peaks = [], []
     background = None
     frames = man["frames"]
+    cam = model.camera.camera
+    want_hw = (int(cam.height_px), int(cam.width_px))
     it = tqdm(frames, desc="converting frames", unit="frame") if progress else frames
     for fr in it:
         img = cv2.imread(str(scan_dir / fr["file"]), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise UlscalError(f"{scan_dir / fr['file']}: not a readable image (the scan folder is damaged)")
+        if img.ndim != 2 or img.shape != want_hw:
+            size = f"{img.shape[1]}×{img.shape[0]}" + ("" if img.ndim == 2 else f"×{img.shape[2]} channels")
+            raise UlscalError(f"{scan_dir / fr['file']}: a {size} frame, but the calibration {cal_path} is of a "
+                              f"{want_hw[1]}×{want_hw[0]} single-channel camera: a frame of another camera (or a "
+                              "cropped or colour one) cannot be triangulated with it; nothing was written")
         if not fr["laser_on"]:
             background = img
             continue
