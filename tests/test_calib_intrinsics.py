@@ -326,6 +326,44 @@ def test_cli_success_json_summary(tmp_path, capsys):
 
 
 @needs_real
+def test_copies_of_one_view_are_one_view(tmp_path, capsys):
+    """Issue 20 item 6: 200 copies of one image were calibrated as 200 independent views (fx 925 ±
+    26 px against ≈ 519, exit 0). Copies are one view: with only copies there are too few views
+    (exit 2, the copies named); copies among distinct views are dropped and the result is that of
+    the distinct views alone."""
+    one = tmp_path / "one"
+    one.mkdir()
+    data = (REAL / "left03.jpg").read_bytes()
+    for k in range(12):
+        (one / f"copy{k:02d}.jpg").write_bytes(data)
+    out = tmp_path / "cal.json"
+    rc = _run_cli(["calibrate", "intrinsics", "--images", str(one), "--target", "chessboard:9x6:1mm",
+                   "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and not out.exists()
+    assert "duplicate_view" in err and "copy05.jpg" in err and "copy00.jpg" in err and "Traceback" not in err
+    # five distinct views, each also copied twice: the same calibration as the five alone
+    mixed, alone = tmp_path / "mixed", tmp_path / "alone"
+    mixed.mkdir()
+    alone.mkdir()
+    for k in (1, 2, 3, 4, 5):
+        b = (REAL / f"left{k:02d}.jpg").read_bytes()
+        (alone / f"v{k}.jpg").write_bytes(b)
+        for c in range(3):
+            (mixed / f"v{k}_{c}.jpg").write_bytes(b)
+    res = []
+    for folder in (mixed, alone):
+        o = tmp_path / f"{folder.name}.json"
+        assert _run_cli(["calibrate", "intrinsics", "--images", str(folder), "--target", "chessboard:9x6:1mm",
+                         "--out", str(o), "--json", "--no-progress"]) == 0
+        res.append(json.loads(capsys.readouterr().out))
+    assert res[0]["n_views_used"] == res[1]["n_views_used"] == 5
+    assert sum(v.startswith("duplicate_view") for v in res[0]["rejected"].values()) == 10
+    assert res[0]["fx_px"] == pytest.approx(res[1]["fx_px"], rel=1e-9)
+    assert res[0]["sigma"] == pytest.approx(res[1]["sigma"], rel=1e-6)
+
+
+@needs_real
 def test_cli_bad_folder_exit_2_names_files_and_writes_nothing(tmp_path, capsys):
     imgs = tmp_path / "imgs"
     imgs.mkdir()

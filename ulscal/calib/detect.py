@@ -73,6 +73,7 @@ __all__ = [
     "detect_corners",
     "detect_image",
     "detect_folder",
+    "duplicate_views",
     "list_images",
     "subpix_half_windows",
 ]
@@ -163,6 +164,39 @@ class FolderDetection:
 
 
 # ------------------------------------------------------------------------------- loading
+def duplicate_views(detections, *, tol_px: float = 0.5) -> dict:
+    """Views that repeat an earlier one: ``{file: earlier file}``.
+
+    Two detections are one view when they come from images of one size, found the same corners
+    (the same ids) and place them within ``tol_px`` of each other (RMS): the same board pose,
+    whether the file was copied or the shot retaken without moving anything. Such a view adds no
+    geometry — counting it again would make the calibration look better determined than it is
+    (200 copies of one image calibrated as 200 views: fx 925 ± 26 px against ≈ 519). The first
+    of each group (in the order given) is kept.
+
+    Parameters
+    ----------
+    detections : sequence of Detection
+    tol_px : float
+        RMS corner distance below which two detections are one pose, px (distinct hand-held
+        poses differ by tens of pixels).
+    """
+    keep: list = []
+    out: dict = {}
+    for d in detections:
+        ids = np.asarray(d.ids)
+        for k in keep:
+            if k.image_size != d.image_size or k.ids.shape != ids.shape or not np.array_equal(k.ids, ids):
+                continue
+            rms = float(np.sqrt(np.mean(np.sum((np.asarray(k.corners_px) - np.asarray(d.corners_px)) ** 2, axis=1))))
+            if rms <= tol_px:
+                out[d.file] = k.file
+                break
+        else:
+            keep.append(d)
+    return out
+
+
 def _check_container(data: bytes, name: str) -> None:
     """Refuse empty and truncated JPEG / PNG files (OpenCV decodes those partially, silently)."""
     if len(data) == 0:

@@ -162,7 +162,7 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     """
 
     from ulscal.calib.calfile import calibration_from_intrinsics, write_calibration
-    from ulscal.calib.detect import detect_corners, detect_folder, load_image
+    from ulscal.calib.detect import detect_corners, detect_folder, duplicate_views, load_image
     from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
     from ulscal.calib.intrinsics import calibrate_intrinsics
     from ulscal.calib.laser_plane import RigStop, calibrate_laser_plane_stops
@@ -196,10 +196,12 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
 
     # 1. intrinsics
     det = detect_folder(images / "boards", target, progress=progress)
-    if len(det.detections) < 3:
-        raise CalibrationError(f"{images / 'boards'}: {len(det.detections)} usable board views "
-                               f"(rejected: {det.rejected}); the station needs at least 3, better 10–20")
-    ds = det.detections
+    dup = duplicate_views(det.detections)                 # copies of one pose are one view
+    ds = [d for d in det.detections if d.file not in dup]
+    if len(ds) < 3:
+        rej = {**det.rejected, **{f: f"the same board pose as {first}" for f, first in dup.items()}}
+        raise CalibrationError(f"{images / 'boards'}: {len(ds)} usable distinct board views "
+                               f"(rejected: {rej}); the station needs at least 3, better 10–20")
     hold = max(2, len(ds) // 5)
     intr0 = calibrate_intrinsics([d.object_points for d in ds], [d.corners_px for d in ds], ds[0].image_size,
                                  names=[d.file for d in ds], holdout=hold)

@@ -172,7 +172,7 @@ def _run_intrinsics(args, rejected: dict) -> int:
 
     from ulscal.calib.calfile import (calibration_from_intrinsics, export_opencv_yaml, export_ros_camera_info,
                                       write_calibration)
-    from ulscal.calib.detect import detect_folder
+    from ulscal.calib.detect import detect_folder, duplicate_views
     from ulscal.calib.errors import CalibrationError
     from ulscal.calib.intrinsics import MIN_VIEWS, OutlierRule, calibrate_intrinsics
     from ulscal.jigs.targets import parse_target
@@ -213,6 +213,12 @@ def _run_intrinsics(args, rejected: dict) -> int:
                                 f"{size[0]}×{size[1]} px: all images must come from one camera mode")
             print(f"ulscal calibrate intrinsics: {d.file}: {rejected[d.file]}", file=sys.stderr)
         dets = [d for d in dets if d.image_size == size]
+        dup = duplicate_views(dets)
+        for f, first in dup.items():
+            rejected[f] = (f"duplicate_view: the same board pose as {first} (its corners within 0.5 px): a copy or "
+                           "a retake without moving adds no geometry and would be counted twice")
+            print(f"ulscal calibrate intrinsics: {f}: {rejected[f]}", file=sys.stderr)
+        dets = [d for d in dets if d.file not in dup]
     if len(dets) < MIN_VIEWS:
         why = "; ".join(f"{k}: {v}" for k, v in rejected.items())
         good = f" ({', '.join(d.file for d in dets)})" if dets else ""
