@@ -290,9 +290,30 @@ def test_interrupted_while_creating_restarts_with_the_expected_header(tmp_path):
     assert [r.index for r in iter_profiles(p)] == [0]
 
 
+def test_a_file_of_another_scan_without_profiles_is_moved_aside_not_blocking(tmp_path):
+    """Issue 20 item 11: a scan the device refused left a header-only file that blocked the
+    corrected rerun until deleted by hand. A file that holds no profile is nothing to resume: its
+    bytes go to ``<file>.replaced-1`` and the new scan starts in its place; with a profile in it,
+    the mismatch is refused as before."""
+    p = tmp_path / "h.ulsraw"
+    RawCaptureWriter.create(p, header(n=99)).close()            # refused scan: header and events only
+    old = p.read_bytes()
+    w = RawCaptureWriter.resume(p, expect=header())
+    assert w.resumed is None and w.replaced_sidecar == tmp_path / "h.ulsraw.replaced-1"
+    assert w.replaced_sidecar.read_bytes() == old
+    w.append(stripe(0))
+    w.close()
+    assert read_header(p).plan == header().plan and [r.index for r in iter_profiles(p)] == [0]
+    assert any(e["kind"] == "restart" for e in summarize(p).events)
+    with pytest.raises(HeaderMismatchError, match="scan_plan.n_profiles"):
+        RawCaptureWriter.resume(p, expect=header(n=99))          # now it holds a profile
+
+
 def test_header_mismatch_is_refused_with_the_differences(tmp_path):
     p = tmp_path / "m.ulsraw"
-    RawCaptureWriter.create(p, header()).close()
+    w = RawCaptureWriter.create(p, header())
+    w.append(stripe(0))                                   # a profile: the file holds a capture
+    w.close()
     with pytest.raises(HeaderMismatchError, match="device.serial_number") as ei:
         RawCaptureWriter.resume(p, expect=header(serial="ULS100-OTHER"))
     assert ei.value.differences == {"device.serial_number": ("ULS100-SIM-0001", "ULS100-OTHER")}

@@ -1098,11 +1098,11 @@ def _lock(fd: int, path: Path) -> None:
         raise CaptureLockedError(f"{path}: another process is writing this capture; stop it first") from None
 
 
-def _move_tail(fd: int, path: Path, start: int, size: int) -> Path:
-    """Copy bytes ``start:size`` to a new ``<file>.torn-<n>`` (fsynced), then truncate."""
+def _move_tail(fd: int, path: Path, start: int, size: int, kind: str = "torn") -> Path:
+    """Copy bytes ``start:size`` to a new ``<file>.<kind>-<n>`` (fsynced), then truncate."""
     n = 1
     while True:
-        side = path.with_name(f"{path.name}.torn-{n}")
+        side = path.with_name(f"{path.name}.{kind}-{n}")
         try:
             sfd = os.open(side, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
             break
@@ -1174,6 +1174,7 @@ class RawCaptureWriter:
         self.fsync_count = 0
         self.resumed: CaptureSummary | None = None
         self.torn_sidecar: Path | None = None
+        self.replaced_sidecar: Path | None = None      # a profile-less file of another scan, moved aside
         self._broken: str | None = None
 
     # ------------------------------------------------------------------ opening
@@ -1238,6 +1239,7 @@ class RawCaptureWriter:
         """
         _check_policy(fsync, fsync_every, fsync_interval_s)
         path = Path(path)
+        restarted = None
         try:
             fd = os.open(path, os.O_RDWR | os.O_APPEND)
         except FileNotFoundError:
@@ -1267,21 +1269,39 @@ class RawCaptureWriter:
                 s.torn_bytes, s.good_end = size, 0
                 header = expect
             else:
-                if expect is not None:
-                    diffs = header.mismatches(expect)
-                    if diffs:
-                        what = "; ".join(f"{k}: file has {a!r}, expected {b!r}" for k, a, b in
-                                         ((k, *v) for k, v in diffs.items()))
-                        raise HeaderMismatchError(f"{path}: this capture is of another scan ({what}); resume the "
-                                                  "matching capture or start a new file", diffs)
+                diffs = header.mismatches(expect) if expect is not None else {}
+                empty = s.n_profiles == 0 and not s.damaged and not s.unknown_records
+                if diffs and empty:
+                    # a file of another scan that holds no profile (e.g. a scan the device refused):
+                    # nothing to resume and nothing to lose — its bytes (header, events) go to a
+                    # sidecar and the file starts afresh with ``expect``
+                    sidecar = _move_tail(fd, path, 0, size, kind="replaced")
+                    s.torn_bytes, s.good_end = 0, 0
+                    header = expect
+                    restarted = diffs
+                elif diffs:
+                    what = "; ".join(f"{k}: file has {a!r}, expected {b!r}" for k, a, b in
+                                     ((k, *v) for k, v in diffs.items()))
+                    raise HeaderMismatchError(f"{path}: this capture is of another scan ({what}); resume the "
+                                              "matching capture or start a new file", diffs)
                 if s.torn_bytes:
                     sidecar = _move_tail(fd, path, s.good_end, size)
         except BaseException:
             os.close(fd)
             raise
-        s.torn_sidecar = str(sidecar) if sidecar is not None else None
         w = cls(path, fd, header, set(s.indices), fsync=fsync, fsync_every=fsync_every,
                 fsync_interval_s=fsync_interval_s)
+        if restarted:
+            # not a resume: a new capture in the place of a file that held no profile of another scan
+            w.resumed, w.torn_sidecar, w.replaced_sidecar = None, None, sidecar
+            w._write_header()
+            _fsync_dir(path)
+            w.add_event("restart", f"the file held no profile of another scan ({', '.join(sorted(restarted))} "
+                                   f"differed); its bytes are in {sidecar.name}: a new capture starts",
+                        replaced_sidecar=str(sidecar), differed=sorted(restarted), software_version=__version__,
+                        host=_host_info())
+            return w
+        s.torn_sidecar = str(sidecar) if sidecar is not None else None
         w.resumed, w.torn_sidecar = s, sidecar
         if s.header is None:
             w._write_header()
