@@ -102,3 +102,20 @@ def test_speckle_statistics():
     assert f.mean() == pytest.approx(1.0, abs=0.01)
     assert f.std() == pytest.approx(1 / np.sqrt(M), rel=0.03)
     assert speckle_grains_per_pixel(532.0, 16.0, 3.0) == 1.0   # fully developed speckle
+
+
+def test_expose_does_not_depend_on_the_memory_layout_of_its_inputs():
+    """A Fortran-ordered (or strided) expected image gives the same picture as a C-ordered one —
+    the laser's speckle included (the in-place speckle step must not write into a temporary)."""
+    sensor = load_device("uls100").sensor
+    sig = np.full((40, 60), 40.0)
+    laser = np.zeros((40, 60))
+    laser[:, 28:32] = 5000.0
+    kw = dict(speckle_grains=3.0)
+    a = expose(sig, sensor, np.random.default_rng(1), laser_e=laser, speckle_rng=np.random.default_rng(2), **kw)
+    b = expose(np.asfortranarray(sig), sensor, np.random.default_rng(1), laser_e=np.asfortranarray(laser),
+               speckle_rng=np.random.default_rng(2), **kw)
+    c = expose(np.asfortranarray(sig), sensor, np.random.default_rng(1), laser_e=laser,
+               speckle_rng=np.random.default_rng(2), **kw)
+    assert np.array_equal(a, b) and np.array_equal(a, c)
+    assert a[:, 28:32].mean() > 10 * a[:, :20].mean()          # the stripe is there

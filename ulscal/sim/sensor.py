@@ -62,9 +62,9 @@ def expose(signal_e, sensor, rng: np.random.Generator, *, laser_e=None, speckle_
     -------
     image : ndarray, shape (H, W), uint8 for ≤ 8-bit sensors else uint16, DN.
     """
-    e = np.array(signal_e, dtype=np.float64)                      # a copy: the caller's stays
+    e = np.array(signal_e, dtype=np.float64, order="C")           # a C-ordered copy: the caller's stays
     if laser_e is not None:
-        lz = np.asarray(laser_e, dtype=np.float64)
+        lz = np.ascontiguousarray(laser_e, dtype=np.float64)
         if noise and speckle_grains is not None:
             flat = lz.reshape(-1)
             lit = np.flatnonzero(flat > 0)                            # speckle only where laser light falls
