@@ -24,7 +24,7 @@ from ulscal.msis.beams import Beams, MsisError, SonarInfo
 from ulscal.msis.corners import (CHI2_2DOF_95, MAP_MODEL_SIGMA_M, PIPELINE_PRESETS, CornerError, build_corner_map, corner_params,
                                  detect_corners, detect_scan_corners, match_corners, run_corners, scan_points)
 from ulscal.geometry.se2 import oplus_point_jacobians
-from ulscal.msis.poses import PoseCoverageError, Poses
+from ulscal.msis.poses import PoseCoverageError, PoseError, Poses
 from ulscal.msis.segment import (DespikeParams, SegmentError, despike_returns, estimate_thresholds, segment,
                                  segment_params)
 
@@ -413,6 +413,11 @@ def test_pose_covariance_reaches_the_corners_in_the_world():
     with pytest.raises(PoseCoverageError):
         P.cov_at(np.array([150.0]))
     assert Poses(t, np.zeros((11, 3))).cov_at(np.array([1.0])) is None
+    for bad in (np.nan, -1e-4):
+        c2 = cov.copy()
+        c2[4, 1, 1] = bad
+        with pytest.raises(PoseError, match="pose 4"):             # a NaN would make every corner NaN
+            Poses(t, np.zeros((11, 3)), c2)
     # a scan from a static pose with a known pose covariance
     res = render(POOL, x_world_sonar0=(0.5, -0.5, 0.2), seed=1)
     b = res.beams

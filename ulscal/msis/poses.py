@@ -73,6 +73,12 @@ class Poses:
             c = np.asarray(self.cov, dtype=np.float64)
             if c.shape != (t.size, 3, 3):
                 raise PoseError(f"cov must be (M, 3, 3), got {c.shape}")
+            bad = ~np.isfinite(c).all(axis=(1, 2)) | (np.diagonal(c, axis1=1, axis2=2) < 0).any(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise PoseError(f"the covariance of pose {k} (t = {t[k]:.3f} s) is not finite or has a negative "
+                                f"variance ({int(bad.sum())} such poses): give finite variances ≥ 0, or none at all "
+                                "(leave the var_* columns out)")
             object.__setattr__(self, "cov", c)
 
     def __len__(self) -> int:
