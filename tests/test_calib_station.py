@@ -90,9 +90,12 @@ def test_missing_station_file_and_bad_boards(station, tmp_path):
     shutil.copytree(station, bad)
     (bad / "boards" / "board_00.png").write_bytes(b"not an image")
     (bad / "boards" / "board_01.png").write_bytes(np.zeros(10, np.uint8).tobytes())
-    res = run_station(bad, tmp_path / "cal.json", device="uls100", progress=False)
+    shutil.copy(bad / "boards" / "board_05.png", bad / "boards" / "board_99.png")     # a copy of a view
+    res = run_station(bad, tmp_path / "cal.json", device="uls100", progress=False, report_dir=tmp_path / "rep")
     rejected = res.calibration.to_dict()["provenance"]["images_rejected"]
     assert "board_00.png" in rejected and "board_01.png" in rejected
+    assert rejected["board_99.png"].startswith("duplicate_view") and "board_05.png" in rejected["board_99.png"]
+    assert "board_99.png" in (tmp_path / "rep" / "report.json").read_text()
     assert not (tmp_path / "nothing.json").exists()
     assert not any(p.suffix == ".tmp" for p in tmp_path.iterdir())
 

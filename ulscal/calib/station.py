@@ -198,8 +198,9 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     det = detect_folder(images / "boards", target, progress=progress)
     dup = duplicate_views(det.detections)                 # copies of one pose are one view
     ds = [d for d in det.detections if d.file not in dup]
+    rej = {**det.rejected, **{f: (f"duplicate_view: the same board pose as {first} (its corners within 0.5 px): a "
+                                  "copy or a retake without moving adds no geometry") for f, first in dup.items()}}
     if len(ds) < 3:
-        rej = {**det.rejected, **{f: f"the same board pose as {first}" for f, first in dup.items()}}
         raise CalibrationError(f"{images / 'boards'}: {len(ds)} usable distinct board views "
                                f"(rejected: {rej}); the station needs at least 3, better 10–20")
     hold = max(2, len(ds) // 5)
@@ -278,7 +279,7 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
                      "sigma_normal_rad": lp.normal_sigma_rad, "sigma_offset_m": lp.offset_sigma_m,
                      "rms_m": lp.rms_m, "n_points": lp.n_points}
     cal = calibration_from_intrinsics(intr, serial_number=serial, device=dev, target=target.to_dict(),
-                                      images_rejected=det.rejected, command_line=command_line,
+                                      images_rejected=rej, command_line=command_line,
                                       laser_plane=laser_section)
     doc = cal.to_dict()
     doc["T_head_cam"] = {"source": "calibration:station", "matrix": T_head_cam.tolist()}
@@ -308,7 +309,8 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     res.figures["laser_plane"] = lp.to_dict(T_head_cam)
     res.figures["T_head_cam"] = T_head_cam.tolist()
     if report_dir is not None:
-        res.report_dir = _write_station_report(Path(report_dir), intr, det, lp, head_res, checks, passed, res)
+        res.report_dir = _write_station_report(Path(report_dir), intr, det, lp, head_res, checks, passed, res,
+                                               rejected=rej)
     return res
 
 
@@ -320,12 +322,12 @@ def station_report_files() -> tuple[str, ...]:
     return (*INTRINSICS_REPORT_FILES, "station.json", "laser_plane_residuals.png")
 
 
-def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, passed, res) -> Path:
+def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, passed, res, rejected=None) -> Path:
     """HTML + JSON report: the intrinsics sections plus the station's checks and laser/head figures."""
     from ulscal.calib.report import write_intrinsics_report
 
     report_dir.mkdir(parents=True, exist_ok=True)
-    write_intrinsics_report(report_dir, intr, detection_rejected=det.rejected)
+    write_intrinsics_report(report_dir, intr, detection_rejected=det.rejected if rejected is None else rejected)
     station = {"verdict": "PASS" if passed else "FAIL", "checks": checks, "laser_plane": lp.to_dict(),
                "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds}
     (report_dir / "station.json").write_text(json.dumps(to_plain(station), indent=1))
