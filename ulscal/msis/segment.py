@@ -484,7 +484,7 @@ def _capped_spread(upper: np.ndarray, lower: np.ndarray, far: np.ndarray) -> tup
     crossing a pool — they swell the upper tail, not the lower: the cap keeps the threshold at the
     background's (the factor 2 leaves a ring its own spread unless objects at least double it).
     Returns ``(spread, c)``."""
-    ok = far & np.isfinite(upper) & np.isfinite(lower) & (lower > 0)
+    ok = far & np.isfinite(upper) & np.isfinite(lower) & (lower > 0) & (upper > 0)   # degenerate rings say nothing
     if not ok.any():
         return upper, math.nan
     c = float(np.median(upper[ok] / lower[ok]))
@@ -570,8 +570,9 @@ def estimate_thresholds(beams: Beams, params: SegmentParams | str = "adaptive", 
         obj_x = z_med + np.maximum(p.k_object * sp, p.min_excess_db)
         bgname = p.background
         why = (f"adaptive thresholds (preset {p.preset}) from the {len(beams)} beams given: {how}; upper spread of "
-               f"the excess over it per ring = 84th percentile − median over the beams, at most {2 * c_asym:.2f} × "
-               f"its lower spread (floor {floor:.2f} dB), opened "
+               f"the excess over it per ring = 84th percentile − median over the beams"
+               f"{'' if not math.isfinite(c_asym) else f', at most {2 * c_asym:.2f} × its lower spread'} "
+               f"(floor {floor:.2f} dB), opened "
                f"over {width * dr:.2f} m; noise = level + {p.k_noise:g}·spread, object = level + max({p.k_object:g}·"
                f"spread, {p.min_excess_db:g} dB); {gate_why}")
     consider = valid[:, far]

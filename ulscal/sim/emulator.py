@@ -396,7 +396,7 @@ class RenderedSource(ProfileSource):
 
     def _write_truth(self, step, direction, gt) -> None:
         path = self.truth_dir / f"step_{int(step)}_{int(direction):+d}.npz"
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")      # worker processes never share one
         np.savez(tmp, rows=gt.rows, u_px=gt.u_px, p_body=gt.p_body, step=int(step), direction=int(direction))
         os.replace(tmp, path)
 
@@ -484,7 +484,12 @@ class CachedSource(ProfileSource):
     def profiles(self, steps, direction, **kw):
         steps = [int(st) for st in steps]
         with self._lock:
-            cached = {st: self._cache.get((st, int(direction), *sorted(kw.items()))) for st in steps}
+            cached = {}
+            for st in steps:
+                key = (st, int(direction), *sorted(kw.items()))
+                cached[st] = self._cache.get(key)
+                if cached[st] is not None:
+                    self._cache.move_to_end(key)
         fresh = self.source.profiles([st for st in steps if cached[st] is None], direction, **kw)
         try:
             for st in steps:

@@ -8,7 +8,8 @@ the pool off), else the cores this process may run on. The workers start from a 
 Open3D's ray casting — which can deadlock the child); like every spawned `multiprocessing`
 worker they import the calling script again, so a script that uses them must guard its top
 level with ``if __name__ == "__main__":``. Library functions therefore use one process unless
-asked (the CLI asks).
+asked (the CLI asks). The fork server is one per process: the first pool's ``preload`` and the
+environment of that moment are what every later pool's workers start from.
 """
 
 from __future__ import annotations
