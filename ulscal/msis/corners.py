@@ -82,6 +82,7 @@ import numpy as np
 from ulscal.geometry.line2d import intersect_lines_2d
 from ulscal.geometry.polar import cartesian_from_polar, polar_jacobian
 from ulscal.geometry.se2 import ominus, oplus, oplus_point, oplus_point_jacobians, wrap_angle
+from ulscal.msis._presets import preset_with
 from ulscal.msis.beams import Beams, MsisError, split_revolutions
 from ulscal.msis.image import beam_poses_in_frame
 from ulscal.msis.segment import (DespikeParams, Despiked, Returns, SegmentParams, despike_returns, segment,
@@ -364,13 +365,7 @@ CORNER_PRESETS = {"paper": CornerParams(mode="paper", max_dis_m=4.0), "refined":
 
 def corner_params(preset="refined", **overrides) -> CornerParams:
     """A preset of `CORNER_PRESETS` (or a `CornerParams`) with fields changed."""
-    base = preset if isinstance(preset, CornerParams) else CORNER_PRESETS.get(str(preset))
-    if base is None:
-        raise CornerError(f"no corner preset {preset!r}: choose one of {', '.join(CORNER_PRESETS)}")
-    try:
-        return replace(base, **overrides) if overrides else base
-    except TypeError as e:
-        raise CornerError(str(e)) from None
+    return preset_with(CORNER_PRESETS, preset, overrides, CornerParams, CornerError, "corner")
 
 
 @dataclass(frozen=True, eq=False)
@@ -520,8 +515,6 @@ def _paper(pts: ScanPoints, p: CornerParams) -> CornerSet:
     P = pts.p_frame_m
     M = P.shape[0]
     h = (p.window - 1) // 2
-    if M < p.window:
-        return CornerSet.empty(pts, "paper", f"{M} points: fewer than a window of {p.window}")
     centres, theta, dis, ok, I, J = _window_geometry(P, h, pts.closed)
     lo, hi = math.radians(p.min_angle_deg), math.radians(p.max_angle_deg)
     max_dis = np.inf if p.max_dis_m is None else p.max_dis_m
@@ -854,8 +847,6 @@ def _refined(pts: ScanPoints, p: CornerParams) -> CornerSet:
     P = pts.p_frame_m
     M = P.shape[0]
     h = (p.window - 1) // 2
-    if M < p.window:
-        return CornerSet.empty(pts, "refined", f"{M} points: fewer than a window of {p.window}")
     centres, theta, dis, ok, I, J = _window_geometry(P, h, pts.closed)
     margin = math.radians(p.candidate_margin_deg)
     lo, hi = math.radians(p.min_angle_deg) - margin, math.radians(p.max_angle_deg) + margin
@@ -909,6 +900,8 @@ def detect_corners(pts: ScanPoints, params: CornerParams | str = "refined") -> C
     p = corner_params(params)
     if len(pts) and np.any(np.diff(pts.beam) <= 0):
         raise CornerError("detect_corners needs one point per beam in beam order (use Returns.primary())")
+    if len(pts) < p.window:
+        return CornerSet.empty(pts, p.mode, f"{len(pts)} points: fewer than a window of {p.window}")
     return _paper(pts, p) if p.mode == "paper" else _refined(pts, p)
 
 

@@ -67,6 +67,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from ulscal.geometry.se2 import wrap_angle
+from ulscal.msis._presets import preset_with
 from ulscal.msis.beams import Beams, MsisError
 
 __all__ = ["SegmentError", "SegmentParams", "SEGMENT_PRESETS", "segment_params", "Thresholds", "Returns",
@@ -188,17 +189,7 @@ SEGMENT_PRESETS = {
 
 def segment_params(preset="adaptive", **overrides) -> SegmentParams:
     """A preset of `SEGMENT_PRESETS` (or a `SegmentParams`) with fields changed."""
-    if isinstance(preset, SegmentParams):
-        base = preset
-    else:
-        try:
-            base = SEGMENT_PRESETS[str(preset)]
-        except KeyError:
-            raise SegmentError(f"no segmentation preset {preset!r}: choose one of {', '.join(SEGMENT_PRESETS)}") from None
-    try:
-        return replace(base, **overrides) if overrides else base
-    except TypeError as e:
-        raise SegmentError(str(e)) from None
+    return preset_with(SEGMENT_PRESETS, preset, overrides, SegmentParams, SegmentError, "segmentation")
 
 
 @dataclass(frozen=True, eq=False)
