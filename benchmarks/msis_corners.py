@@ -91,16 +91,17 @@ def _in_sight(o, T, segs) -> np.ndarray:
     return out
 
 
-def _seen_from(res, T) -> np.ndarray:
-    """(C, 2) true sonar position at the ping whose beam pointed nearest each corner T (C, 2)."""
+def _sweep_beams(res, T) -> np.ndarray:
+    """(C,) index of the ping whose beam pointed nearest each corner T (C, 2), true poses."""
     xw = res.x_world_sonar
     heading = xw[:, 2] + res.beams.bearing_rad
-    out = np.zeros((len(T), 2))
-    for j, t in enumerate(T):
-        ang = np.arctan2(t[1] - xw[:, 1], t[0] - xw[:, 0])
-        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (ang - heading))))))
-        out[j] = xw[k, :2]
-    return out
+    ang = np.arctan2(T[:, None, 1] - xw[None, :, 1], T[:, None, 0] - xw[None, :, 0])
+    return np.argmin(np.abs(np.angle(np.exp(1j * (ang - heading[None, :])))), axis=1).astype(np.int64)
+
+
+def _seen_from(res, T) -> np.ndarray:
+    """(C, 2) true sonar position at the ping whose beam swept each corner T (C, 2)."""
+    return res.x_world_sonar[_sweep_beams(res, T), :2] if len(T) else np.zeros((0, 2))
 
 
 def _static_reference(res, pool, seed: int) -> tuple[int, int]:
@@ -112,12 +113,9 @@ def _static_reference(res, pool, seed: int) -> tuple[int, int]:
     T = np.array([t["xy_world_m"] for t in truth]).reshape(-1, 2)
     A = np.array([t["angle_deg"] for t in truth])
     xw = res.x_world_sonar
-    heading = xw[:, 2] + res.beams.bearing_rad
     segs = _segments(res)
     found = view = 0
-    for j, t in enumerate(T):
-        ang = np.arctan2(t[1] - xw[:, 1], t[0] - xw[:, 0])
-        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (ang - heading))))))
+    for j, (t, k) in enumerate(zip(T, _sweep_beams(res, T))):
         o = xw[k, :2]
         if not (BAND[0] <= A[j] <= BAND[1] and np.hypot(*(t - o)) < res.beams.range_m[0] - 0.5
                 and _in_sight(o, T[j:j + 1], segs)[0]):
