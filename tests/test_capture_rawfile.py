@@ -427,7 +427,7 @@ def test_fsync_policies_are_honoured(tmp_path, fsyncs, monkeypatch):
     assert fsyncs == [ends[0], ends[10], ends[20], ends[25]]
     fsyncs.clear()
     clock = [0.0]
-    monkeypatch.setattr(rawfile, "_clock", lambda: clock[0])
+    monkeypatch.setattr(rawfile.writer, "_clock", lambda: clock[0])   # the writer's clock
     w = RawCaptureWriter.create(tmp_path / "t.ulsraw", header(25), fsync="interval", fsync_every=None,
                                 fsync_interval_s=1.0)
     sizes = []
