@@ -55,7 +55,7 @@ def test_commands_params_status_and_typed_naks():
     try:
         with ScannerClient(em.port, baud=921600) as c:
             info = c.connect()
-            assert (info.serial_number, info.image_height_px, info.protocol_version) == ("ULS100-SIM-0001", 582, "1.0")
+            assert (info.serial_number, info.image_height_px, info.protocol_version) == ("ULS100-SIM-0001", 582, "1.1")
             assert c.get_status().state.name == "BOOT"
             c.home()
             assert c.wait_idle(timeout_s=5).head_step == 0
@@ -176,7 +176,7 @@ def test_another_protocol_version_is_refused_naming_both(variant):
             c.connect()
         assert c.stats.retries == 0                            # at the first answer, no retries
         msg = str(e.value)
-        assert e.value.host_version == "1.0" and "upgrade the older side" in msg
+        assert e.value.host_version == "1.1" and "upgrade the older side" in msg
         if variant == "frame_version":
             assert e.value.device_version == "2.3" and "2.3" in msg
         n_sent = c.stats.bytes_tx

@@ -97,7 +97,7 @@ def home(host):
 def test_identify_first_frame_sync_and_power_up_state(device):
     em, host = device
     r = host.ask("identify", flags=int(FrameFlag.SYNC))
-    assert r.name == "identify_reply" and r["protocol_major"] == 1 and r["protocol_minor"] == 0
+    assert r.name == "identify_reply" and r["protocol_major"] == 1 and r["protocol_minor"] == 1
     assert r["serial_number"] == "ULS100-SIM-0001" and r["image_height_px"] == 582 and r["max_held_profiles"] == 6
     assert r.flags & FrameFlag.SYNC and r.seq == 0                 # the device's first frame since power-up
     st = host.ask("get_status")
@@ -161,7 +161,7 @@ def test_another_major_version_gets_identify_reply_or_version_mismatch(device):
     em, host = device
     host.send_raw(encode_frame(Frame(0x21, 0, 1, 0x01, 9, 0, b"")))      # identify, protocol 2.1
     r = host.read(1.0, until=lambda m: m.name == "identify_reply")[-1]
-    assert r["request_seq"] == 9 and r.version == 0x10                   # answered in its own version
+    assert r["request_seq"] == 9 and r.version == 0x11                   # answered in its own version
     host.send_raw(encode_frame(Frame(0x21, 0, 1, 0x09, 10, 0, b"")))     # get_status, protocol 2.1
     r = host.read(1.0, until=lambda m: m.name == "nak")[-1]
     assert r["error_code"] == ErrorCode.VERSION_MISMATCH and "2.1" in r["detail"]

@@ -169,3 +169,59 @@ def test_device_fault_stops_the_scan_with_a_typed_error_and_keeps_the_capture(ca
     assert e.value.error_flags
     s = summarize(out)
     assert s.n_profiles == 20 and not s.complete and "device_error" in [ev["kind"] for ev in s.events]
+
+
+# ----------------------------------------------------------------------------- the mechanical sector's ends
+def _cal_with_zero_offset_error(tmp_path, dz_deg):
+    d = true_calibration(DEV).to_dict()
+    d["head"]["zero_offset_deg"] += dz_deg        # a calibrated zero offset a fraction of a step off the firmware's
+    p = tmp_path / f"cal_{dz_deg:+.3f}.json"
+    write_calibration(p, d)
+    return p
+
+
+@pytest.mark.parametrize("dz_deg, sector", [(-0.006, (84.7, 85.0, 0.018)), (0.012, (-85.0, -84.7, 0.018)),
+                                            (-0.006, (85.0, 84.7, 0.018))])
+def test_a_scan_to_the_end_stop_fits_the_devices_sector(tmp_path, dz_deg, sector):
+    # the documented full-resolution scan reaches the mechanical sector's ends; with the calibrated
+    # zero offset a fraction of a step off, the host's plan rounded one step past the device's last
+    # step and set_params was refused (NAK BAD_VALUE "outside the mechanical sector -4745..4698")
+    from ulscal.calib.calfile import read_calibration
+    from ulscal.capture.rawfile import read_header
+
+    lo, hi = SyntheticSource.for_device(DEV).sector_steps
+    cal = _cal_with_zero_offset_error(tmp_path, dz_deg)
+    st = plan_steps(_kinematics(read_calibration(cal)), *sector)
+    assert min(st.first_step, st.last_step) < lo or max(st.first_step, st.last_step) > hi   # the plan leaves it
+    out = tmp_path / "end.ulsraw"
+    res, _ = capture(cal, out, sector=sector)
+    assert res.complete and res.sector_trimmed_steps == 1
+    h = read_header(out)
+    got = profiles(out)[0]
+    steps = [got[i].step for i in range(res.n_planned)]
+    assert lo <= min(steps) and max(steps) <= hi and (lo in steps or hi in steps), steps
+    assert np.all(np.abs(np.diff(steps)) == 1) and h.notes["sector_trimmed_steps"] == 1
+    assert res.device["sector_steps"] == (lo, hi)
+
+
+def test_a_plan_far_outside_the_devices_sector_is_refused_before_writing(tmp_path):
+    from ulscal.capture.session import CaptureSetupError
+
+    cal = _cal_with_zero_offset_error(tmp_path, -0.3)          # 17 steps: not a rounding difference
+    out = tmp_path / "far.ulsraw"
+    with pytest.raises(CaptureSetupError, match=r"leave the device's mechanical sector -4745\.\.4698 by 17 steps \(0\.306°\)"):
+        capture(cal, out, sector=(84.0, 85.0, 0.018))
+    assert not out.exists()
+
+
+def test_fit_plan_to_device_keeps_the_spacing_and_leaves_a_fitting_plan_alone():
+    from ulscal.capture.session import ScanSteps, fit_plan_to_device
+
+    st = ScanSteps(-4746, 3, 1, 10, 0.018)                       # -4746 … -4719
+    assert fit_plan_to_device(st, None) == (st, 0)
+    assert fit_plan_to_device(st, (-4746, 4698)) == (st, 0)
+    f, n = fit_plan_to_device(st, (-4745, 4698))
+    assert (f.first_step, f.step_size_steps, f.direction, f.last_step) == (-4745, 3, 1, -4721) and n == 1 + 2
+    down = ScanSteps(4700, 2, -1, 5, 0.018)                      # 4700 … 4692
+    f, n = fit_plan_to_device(down, (-4745, 4698))
+    assert (f.first_step, f.last_step, f.n_profiles) == (4698, 4692, 4) and n == 2

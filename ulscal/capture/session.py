@@ -157,6 +157,58 @@ def plan_steps(kin, start_deg: float, end_deg: float, step_deg: float) -> ScanSt
     return ScanSteps(int(s0), int(k), int(d), int(n), float(kin.step_deg))
 
 
+#: Largest shift of a sector end, degrees, that `fit_plan_to_device` makes without asking: the
+#: calibrated zero offset and the firmware's differ by a few motor steps at most.
+DEVICE_SECTOR_TOLERANCE_DEG = 0.1
+
+
+def fit_plan_to_device(steps: ScanSteps, sector_steps) -> tuple:
+    """The plan with its ends moved inward onto the device's mechanical sector, if it leaves it.
+
+    The host plans with the calibration's zero offset, the device limits its head with the
+    firmware's; at the ends of the mechanical sector the two can round to steps one apart (a
+    ``--sector=-85:85`` plan ending at step 4699 on a device whose last step is 4698). A plan end
+    outside the device's ``sector_min_step..sector_max_step`` (protocol 1.1 ``identify_reply``)
+    by at most `DEVICE_SECTOR_TOLERANCE_DEG` moves onto the limit; the spacing stays the same.
+
+    Parameters
+    ----------
+    steps : ScanSteps
+        The plan from `plan_steps`.
+    sector_steps : (int, int) or None
+        The device's step limits; None (a protocol 1.0 device): the plan is returned unchanged.
+
+    Returns
+    -------
+    (ScanSteps, int)
+        The plan and how many motor steps its sector lost at the two ends together (0: unchanged).
+
+    Raises
+    ------
+    CaptureSetupError
+        A plan end outside the device's sector by more than the tolerance, or nothing left.
+    """
+    if sector_steps is None:
+        return steps, 0
+    lo, hi = (int(v) for v in sector_steps)
+    a, b = steps.first_step, steps.last_step
+    lim = max(1, int(math.floor(DEVICE_SECTOR_TOLERANCE_DEG / steps.motor_step_deg + 1e-9)))
+    worst = max(lo - min(a, b), max(a, b) - hi, 0)
+    if worst == 0:
+        return steps, 0
+    deg = steps.motor_step_deg
+    if worst > lim or lo > hi:
+        raise CaptureSetupError(
+            f"the scan's motor steps {min(a, b)}..{max(a, b)} leave the device's mechanical sector {lo}..{hi} "
+            f"by {worst} steps ({worst * deg:.3f}°): the calibration's zero offset does not fit this device's head "
+            "(another device's calibration, or a head that needs re-calibration), or the sector is too wide; scan a "
+            "narrower --sector")
+    a2, b2 = min(max(a, lo), hi), min(max(b, lo), hi)
+    n = abs(b2 - a2) // steps.step_size_steps + 1
+    fitted = ScanSteps(a2, steps.step_size_steps, steps.direction, int(n), steps.motor_step_deg)
+    return fitted, abs(a2 - a) + abs(b - fitted.last_step)
+
+
 @dataclass(frozen=True)
 class ScanConfig:
     """What to scan and where to write it (the ``ulscal scan`` options).
@@ -240,6 +292,9 @@ class ScanResult:
         `ulscal.protocol.client.LinkStats`.
     device : dict
         The device's identify reply.
+    sector_trimmed_steps : int
+        Motor steps the plan's ends moved inward onto the device's mechanical sector
+        (`fit_plan_to_device`; 0: the plan as asked).
     """
 
     path: str
@@ -258,6 +313,7 @@ class ScanResult:
     link_use: float = 0.0
     link_stats: dict = field(default_factory=dict)
     device: dict = field(default_factory=dict)
+    sector_trimmed_steps: int = 0
 
     def to_dict(self) -> dict:
         from ulscal.io.files import to_plain
@@ -334,6 +390,7 @@ class ScanSession:
         self.config = config
         self.client = client
         self.progress = bool(progress)
+        self._trimmed = 0
         self.writer = None
         self.steps: ScanSteps | None = None
         self._bar = None
@@ -391,10 +448,13 @@ class ScanSession:
             if abs(info.step_deg - steps.motor_step_deg) > 1e-6 * steps.motor_step_deg:
                 raise CaptureSetupError(f"the device's motor step is {info.step_deg:.9g}°, the calibration's "
                                         f"{steps.motor_step_deg:.9g}°: wrong calibration or device configuration")
+            steps, self._trimmed = fit_plan_to_device(steps, info.sector_steps)
+            self.steps = steps
             d = steps.direction
             plan = ScanPlan(float(kin.angle_deg(steps.first_step, d)), float(kin.angle_deg(steps.last_step, d)),
                             steps.step_size_steps * steps.motor_step_deg, steps.n_profiles)
             notes = {"scan_steps": steps.to_dict(), "port": cfg.port,
+                     **({"sector_trimmed_steps": self._trimmed} if self._trimmed else {}),
                      "device": {"firmware_version": info.firmware_version, "protocol": info.protocol_version},
                      **cfg.notes}
             header = CaptureHeader(info.serial_number, info.device_profile, cal.checksum, cfg.temperature_c,
@@ -443,7 +503,8 @@ class ScanSession:
         return ScanResult(str(cfg.out), steps.n_profiles, steps.n_profiles - len(missing), missing, not missing,
                           resumed, self._received, self._replays, self._reacquired, self._lost, self._disconnects,
                           dt, self._received / dt if dt > 0 else 0.0,
-                          client.stats.bytes_rx * 10.0 / cfg.baud / dt if dt > 0 else 0.0, stats, dict(info.__dict__))
+                          client.stats.bytes_rx * 10.0 / cfg.baud / dt if dt > 0 else 0.0, stats, dict(info.__dict__),
+                          self._trimmed)
 
     def _shutdown_device(self, *, stop: bool = False) -> None:
         """Laser off (and, after an error, stop a scan that may still run), then close the port.

@@ -257,6 +257,10 @@ def run_scan_cmd(args) -> int:
             em.stop()
     summary = {"scan": res.to_dict()}
     s = res
+    if s.sector_trimmed_steps:
+        lo, hi = s.device["sector_steps"]
+        print(f"note: the sector's ends moved inward by {s.sector_trimmed_steps} motor step(s) onto the device's "
+              f"mechanical sector (steps {lo}..{hi})", file=sys.stderr)
     print(f"captured {s.n_profiles} of {s.n_planned} profiles into {s.path} ({s.received} this session"
           f"{', resumed' if s.resumed else ''}; retransmitted {s.retransmitted}, re-acquired {s.reacquired}, "
           f"{s.profiles_per_s:.1f} profiles/s, link {100 * s.link_use:.0f} %)", file=sys.stderr)

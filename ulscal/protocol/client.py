@@ -204,6 +204,9 @@ class DeviceInfo:
     max_chunk_bytes : int
         Largest ``data`` of image / calibration chunks.
     address : int
+    sector_steps : tuple of int or None
+        ``(sector_min_step, sector_max_step)``: the motor steps the head may be sent to (protocol
+        1.1); None from a 1.0 device, which does not say.
     """
 
     serial_number: str
@@ -217,6 +220,7 @@ class DeviceInfo:
     max_held_profiles: int
     max_chunk_bytes: int
     address: int = 1
+    sector_steps: tuple | None = None
 
     @property
     def protocol_version(self) -> str:
@@ -826,7 +830,8 @@ class ScannerClient:
         self.info = DeviceInfo(
             m["serial_number"], m["firmware_version"], m["device_profile"], m["protocol_major"], m["protocol_minor"],
             m["image_width_px"], m["image_height_px"], float(m["step_deg"]), m["max_held_profiles"],
-            m["max_chunk_bytes"], self.address)
+            m["max_chunk_bytes"], self.address,
+            None if m["sector_min_step"] is None else (int(m["sector_min_step"]), int(m["sector_max_step"])))
         return self.info
 
     def get_params(self) -> DeviceParams:

@@ -27,7 +27,8 @@ a device→host message goes from a device (1..247) to the host (0).
 
 Versioning: frames of another major version are ``bad_version``. A frame of a *newer minor*
 version may carry fields appended after the ones this table knows; they are ignored. From an
-equal or older minor version the body must match the fields exactly.
+equal or older minor version the body must match exactly the fields of that version; the fields a
+later minor appended (``since_minor``) decode as ``None``.
 
 Example
 -------
@@ -178,14 +179,19 @@ def _check_value(spec: MessageSpec, f, v):
 
 
 class _Codec:
-    """Body encoder/decoder of one message, compiled from its `MessageSpec`."""
+    """Body encoder/decoder of one message, compiled from its `MessageSpec`.
 
-    def __init__(self, spec: MessageSpec):
+    ``minor`` below the table's: the body of that older minor version, which holds only the fields
+    with ``since_minor <= minor``; `decode` gives the later fields as ``None``.
+    """
+
+    def __init__(self, spec: MessageSpec, minor: int = PROTOCOL_MINOR):
         self.spec = spec
         self.names = frozenset(spec.field_names)
+        self.absent = tuple(f.name for f in spec.fields if f.since_minor > minor)
         self.segments = []  # ("fixed", Struct, fields) | ("var", field)
         run: list = []
-        for f in spec.fields:
+        for f in (f for f in spec.fields if f.since_minor <= minor):
             if f.fixed:
                 run.append(f)
             else:
@@ -270,10 +276,13 @@ class _Codec:
                         raise FieldError(f"{spec.name}.{f.name}: {e}") from None
         if pos != n and not allow_trailing:
             raise FieldError(f"{spec.name}: {n - pos} bytes after the last field (body {n} bytes, fields {pos})")
+        out.update(dict.fromkeys(self.absent))
         return out
 
 
 _CODECS = {m.msg_id: _Codec(m) for m in TABLE.messages}
+#: Decoders of the bodies of older minor versions, ``{(msg_id, minor): _Codec}``.
+_OLDER = {(m.msg_id, k): _Codec(m, k) for m in TABLE.messages for k in range(PROTOCOL_MINOR)}
 
 
 def check_addresses(spec: MessageSpec, src: int, dst: int) -> None:
@@ -337,7 +346,8 @@ def encode_message(msg, fields: Mapping | None = None, *, seq: int, src: int, ds
 def _message_from_frame(frame: Frame) -> Message:
     spec = message_spec(frame.msg_id)
     check_addresses(spec, frame.src, frame.dst)
-    fields = _CODECS[spec.msg_id].decode(frame.body, allow_trailing=frame.minor > PROTOCOL_MINOR)
+    codec = _OLDER[spec.msg_id, frame.minor] if frame.minor < PROTOCOL_MINOR else _CODECS[spec.msg_id]
+    fields = codec.decode(frame.body, allow_trailing=frame.minor > PROTOCOL_MINOR)
     return Message(spec.name, spec.msg_id, frame.seq, frame.src, frame.dst, frame.flags, fields, frame.version)
 
 

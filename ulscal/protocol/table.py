@@ -63,6 +63,10 @@ class FieldSpec:
     bits : str or None
         Name of the table bit field the value is made of (documentation; any bits are accepted).
     doc : str
+    since_minor : int
+        The protocol minor version that appended this field (0: present since the major version
+        began). Frames of an older minor carry only the fields of their version; the decoder gives
+        the newer ones as ``None`` (PROTOCOL.md §10).
     """
 
     name: str
@@ -70,6 +74,7 @@ class FieldSpec:
     enum: str | None = None
     bits: str | None = None
     doc: str = ""
+    since_minor: int = 0
 
     @property
     def fixed(self) -> bool:
@@ -159,7 +164,10 @@ class MessageTable:
         t = d["type"]
         if t not in FIXED_TYPES and t not in VARIABLE_TYPES:
             self._err(f"{where}: unknown field type {t!r}")
-        fs = FieldSpec(str(d["name"]), t, d.get("enum"), d.get("bits"), str(d.get("doc", "")))
+        fs = FieldSpec(str(d["name"]), t, d.get("enum"), d.get("bits"), str(d.get("doc", "")),
+                       int(d.get("since_minor", 0)))
+        if not 0 <= fs.since_minor <= self.minor:
+            self._err(f"{where}: field {fs.name!r} since_minor {fs.since_minor} is not in 0..{self.minor}")
         if fs.enum is not None and fs.enum not in self.doc["enums"]:
             self._err(f"{where}: field {fs.name!r} names unknown enum {fs.enum!r}")
         if fs.bits is not None and fs.bits not in self.doc["bitfields"]:
@@ -216,6 +224,9 @@ class MessageTable:
                 self._err(f"{where}: duplicate field names {names}")
             if any(f.type == "profile" for f in fields[:-1]):
                 self._err(f"{where}: a profile field must be the last field")
+            since = [f.since_minor for f in fields]
+            if since != sorted(since):
+                self._err(f"{where}: a minor version only appends fields (since_minor must not decrease: {since})")
             msgs.append(MessageSpec(mid, str(d["name"]), direction, fields, tuple(d.get("replies", ())),
                                     bool(d.get("broadcast", False)), bool(d.get("while_scanning", False)),
                                     float(d.get("reply_deadline_ms", self.timing["reply_deadline_ms"])),

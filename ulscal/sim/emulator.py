@@ -1111,7 +1111,8 @@ class EmulatedScanner:
                 "device_profile": s.device_name, "image_width_px": s.width_px,
                 "image_height_px": s.n_rows, "step_deg": float(s.step_deg),
                 "max_held_profiles": int(self.config.max_held_profiles),
-                "max_chunk_bytes": int(self.config.max_chunk_bytes)}
+                "max_chunk_bytes": int(self.config.max_chunk_bytes),
+                "sector_min_step": int(s.sector_steps[0]), "sector_max_step": int(s.sector_steps[1])}
 
     def _speed(self) -> float:
         return float(self.config.motion_steps_per_s or self.source.max_steps_per_s)
