@@ -110,7 +110,7 @@ def test_computed_timeouts_follow_the_wire_rules():
     t = c.reply_timeout_s("get_status")
     assert 0.05 < t < 0.2                        # 20 ms deadline + longest status-or-nak wire time + 30 ms
     assert c.reply_timeout_s("capture_image") > 1.0 and c.reply_timeout_s("cal_commit") > 2.0
-    c._scanning = True
+    c.transaction.scanning = True
     assert c.reply_timeout_s("get_status") > t + 0.5          # + one maximum profile frame while scanning
     assert ScannerClient("loop://", baud=921600, slack_s=0.0).reply_timeout_s("get_status") < t
 
@@ -198,7 +198,7 @@ def test_loop_url_own_frames_are_filtered_as_echo():
     c = ScannerClient("loop://", baud=115200, timeout_s=0.05)
     with pytest.raises(NoReplyError):
         c.connect()
-    assert c._dec.counters.not_addressed == 4 and c.stats.bad_frames == {}
+    assert c.transaction.decoder.counters.not_addressed == 4 and c.stats.bad_frames == {}
     c.close()
 
 
@@ -327,7 +327,7 @@ def test_rs485_mode_is_set_on_the_port():
 
     c = ScannerClient("loop://", baud=115200, rs485=True, timeout_s=0.05)
     c.open()
-    mode = c._ser.rs485_mode
+    mode = c.link.serial.rs485_mode
     assert isinstance(mode, serial.rs485.RS485Settings) and mode.rts_level_for_tx and not mode.rts_level_for_rx
     with pytest.raises(NoReplyError):
         c.identify()

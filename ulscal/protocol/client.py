@@ -1,5 +1,13 @@
 """The host side of the wire protocol: a scanner client on pyserial (PROTOCOL.md §4–7, §10–11).
 
+This module is the client's command layer: `ScannerClient` (the commands, the scan stream, image
+and calibration transfers, reconnects) and what they return. It stands on two layers below it,
+which know nothing of the commands: the transaction layer `ulscal.protocol.transaction` (seq
+numbers, one command and its reply with deadline and retries, NAK → typed error, version
+refusal, garbage floods) and the link layer `ulscal.protocol.link` (the port or URL, RS-485,
+reads with a timeout, writes, `LinkStats`). Every name of those layers that a user meets (the
+errors, `LinkStats`, `STANDARD_BAUDS`, `max_reply_wire_bytes`) is importable from here too.
+
 `ScannerClient` opens a device path (``/dev/ttyUSB0``, a pty ``/dev/pts/5``, ``COM3``) or any
 pyserial URL (``socket://host:port``, ``rfc2217://host:port``, ``loop://``), optionally in
 kernel RS-485 mode, and speaks to one device address:
@@ -59,20 +67,20 @@ Example
 
 from __future__ import annotations
 
-import select
-import struct
 import time
-from collections import deque
-from dataclasses import dataclass, field, fields as dc_fields
+from dataclasses import dataclass, fields as dc_fields
 
 from ulscal.protocol.errors import ProtocolError
-from ulscal.protocol.framing import BadFrame, BadFrameKind, max_wire_bytes, wire_time_s
-from ulscal.protocol.messages import Message, MessageDecoder, encode_message
+from ulscal.protocol.link import (STANDARD_BAUDS, LinkError, LinkLostError, LinkStats, PortOpenError,
+                                  SerialLink)
+from ulscal.protocol.messages import Message
 from ulscal.protocol.profile import ProfileRecord
-from ulscal.protocol.sequence import SequenceTracker
-from ulscal.protocol.table import (BROADCAST_ADDRESS, DEVICE_ADDRESS_MAX, DEVICE_ADDRESS_MIN, FIXED_TYPES,
-                                   HOST_ADDRESS, MAX_FRAME_BYTES, PROTOCOL_MAJOR, PROTOCOL_MINOR, TABLE,
-                                   DeviceState, ErrorCode, ErrorFlag, FrameFlag, ScanEnd, message_spec)
+from ulscal.protocol.table import (DEVICE_ADDRESS_MAX, DEVICE_ADDRESS_MIN, PROTOCOL_MAJOR, DeviceState, ErrorCode,
+                                   ErrorFlag, FrameFlag, ScanEnd)
+from ulscal.protocol.transaction import (_MAX_RETRIES, DeviceBusyError, DeviceNakError, GarbageFloodError,
+                                         NoReplyError, NotHomedError, ProfileNotHeldError, Transaction,
+                                         VersionMismatchError)
+from ulscal.protocol.transaction import max_reply_wire_bytes  # noqa: F401 - re-exported (it was defined here)
 
 __all__ = ["ScannerClient", "DeviceInfo", "DeviceParams", "DeviceStatus", "LinkStats", "ProfileReceived",
            "ProfileLost", "ScanEnded", "DeviceErrorReport", "ScanStream", "STANDARD_BAUDS",
@@ -80,57 +88,8 @@ __all__ = ["ScannerClient", "DeviceInfo", "DeviceParams", "DeviceStatus", "LinkS
            "VersionMismatchError", "DeviceRestartedError", "DeviceNakError", "ProfileNotHeldError",
            "DeviceBusyError", "NotHomedError", "DeviceStalledError", "UnexpectedReplyError"]
 
-#: baud rates every device supports (PROTOCOL.md §1), tried in this order after the last one
-STANDARD_BAUDS = (115200, 921600, 460800, 230400, 57600, 38400, 19200, 9600)
-_T = TABLE.timing
-_MAX_RETRIES = int(_T["max_retries"])
-_MARGIN_S = float(_T["host_timeout_margin_ms"]) / 1e3
-_TURNAROUND_CHARS = int(_T["turnaround_chars"])
-_POLL_S = 0.01          # read timeout for URL handlers without a file descriptor
-_READ_CHUNK = 65536
-_INBOX_MAX = 4096
-
 
 # =============================================================================== errors
-class LinkError(ProtocolError):
-    """The link to the device does not work (base of the link-level errors)."""
-
-
-class PortOpenError(LinkError, OSError):
-    """The port or URL cannot be opened (no such device, permission, refused connection, bad URL)."""
-
-
-class LinkLostError(LinkError):
-    """The port failed while open: the device was unplugged, the socket closed, the pty's other
-    end went away."""
-
-
-class NoReplyError(LinkError, TimeoutError):
-    """No answer to a command after all its attempts (nothing, or nothing valid, came back)."""
-
-
-class GarbageFloodError(LinkError):
-    """Only undecodable bytes arrived for longer than the timeout: wrong baud rate, another
-    protocol on the line, or a very noisy link."""
-
-
-class VersionMismatchError(ProtocolError):
-    """The device speaks another major protocol version; the client sends it nothing more.
-
-    Attributes
-    ----------
-    device_version : str
-        ``"major.minor"`` of the device.
-    host_version : str
-        ``"major.minor"`` of this host.
-    """
-
-    def __init__(self, message: str, device_version: str, host_version: str):
-        super().__init__(message)
-        self.device_version = device_version
-        self.host_version = host_version
-
-
 class DeviceRestartedError(LinkError):
     """The device restarted (power cut, brownout, watchdog): SYNC on its frames or state BOOT."""
 
@@ -141,40 +100,6 @@ class DeviceStalledError(LinkError):
 
 class UnexpectedReplyError(ProtocolError):
     """A reply that breaks the protocol rules (wrong type for the command, inconsistent values)."""
-
-
-class DeviceNakError(ProtocolError):
-    """The device refused a command (NAK); nothing was changed.
-
-    Attributes
-    ----------
-    command : str
-    error_code : ErrorCode
-    detail : str
-        The device's explanation (names the offending value).
-    """
-
-    def __init__(self, message: str, command: str, error_code: ErrorCode, detail: str):
-        super().__init__(message)
-        self.command = command
-        self.error_code = error_code
-        self.detail = detail
-
-
-class ProfileNotHeldError(DeviceNakError):
-    """``retransmit_profile`` of a profile that has left the device's hold buffer."""
-
-
-class DeviceBusyError(DeviceNakError):
-    """NAK BUSY: the command is not accepted in the device's current state (scanning, moving)."""
-
-
-class NotHomedError(DeviceNakError):
-    """NAK NOT_HOMED: the head must be homed first."""
-
-
-_NAK_CLASSES = {ErrorCode.PROFILE_NOT_HELD: ProfileNotHeldError, ErrorCode.BUSY: DeviceBusyError,
-                ErrorCode.NOT_HOMED: NotHomedError}
 
 
 # =============================================================================== data
@@ -270,42 +195,6 @@ class DeviceStatus:
     held_count: int
 
 
-@dataclass
-class LinkStats:
-    """Running totals of a client (kept across reconnects).
-
-    ``bytes_rx`` / ``bytes_tx`` on the port, ``commands`` sent (first attempts), ``retries``
-    (attempts with RETRY), ``no_reply`` (commands that failed after every attempt),
-    ``naks``, ``profiles`` received in streams (first copies), ``retransmit_requests``,
-    ``retransmitted`` (answered with the profile), ``lost_profiles`` (no longer held),
-    ``duplicate_profiles`` dropped, ``seq_lost`` (device frames missing by sequence number),
-    ``bad_frames`` by kind, ``other_address`` (valid frames from another device address),
-    ``reconnects``, ``restarts`` (device restarts seen).
-    """
-
-    bytes_rx: int = 0
-    bytes_tx: int = 0
-    commands: int = 0
-    retries: int = 0
-    no_reply: int = 0
-    naks: int = 0
-    profiles: int = 0
-    retransmit_requests: int = 0
-    retransmitted: int = 0
-    lost_profiles: int = 0
-    duplicate_profiles: int = 0
-    seq_lost: int = 0
-    other_address: int = 0
-    reconnects: int = 0
-    restarts: int = 0
-    bad_frames: dict = field(default_factory=dict)
-
-    def as_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dc_fields(self)}
-        d["bad_frames"] = dict(self.bad_frames)
-        return d
-
-
 # stream events --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ProfileReceived:
@@ -347,43 +236,23 @@ class DeviceErrorReport:
     detail: str
 
 
-# =============================================================================== sizes
-def _max_field_bytes(f, *, n_rows: int | None, chunk_bytes: int | None) -> int:
-    if f.type in FIXED_TYPES:
-        return struct.calcsize("<" + FIXED_TYPES[f.type])
-    if f.type == "str":
-        return 1 + 255
-    if f.type == "bytes":
-        return 2 + (chunk_bytes if chunk_bytes is not None else MAX_FRAME_BYTES)
-    # profile: 23-byte header, n_runs, ≤ n_rows (quality, run) pairs, 2 varints per row
-    mv = int(TABLE.profile["max_varint_bytes"])
-    if n_rows is None:
-        return MAX_FRAME_BYTES
-    return 2 + 23 + mv + n_rows * (2 + 3) + 2 * n_rows * mv
-
-
-def max_reply_wire_bytes(command: str, *, n_rows: int | None = None, chunk_bytes: int | None = None) -> int:
-    """Wire bytes (delimiters included) of the longest possible reply to ``command``.
-
-    Parameters
-    ----------
-    command : str
-        A command name.
-    n_rows : int, optional
-        Rows per profile (bounds a ``profile`` reply); None: the maximum frame.
-    chunk_bytes : int, optional
-        The device's ``max_chunk_bytes`` (bounds ``bytes`` fields); None: the maximum frame.
-    """
-    spec = message_spec(command)
-    longest = 0
-    for r in spec.replies:
-        body = sum(_max_field_bytes(f, n_rows=n_rows, chunk_bytes=chunk_bytes) for f in message_spec(r).fields)
-        raw = min(MAX_FRAME_BYTES, 7 + body + 4)
-        longest = max(longest, raw)
-    return max_wire_bytes(longest) + 2
-
-
 # =============================================================================== client
+class _Layer:
+    """An attribute of `ScannerClient` that lives on one of its layers (``link`` or ``transaction``)."""
+
+    def __init__(self, layer: str):
+        self.layer = layer
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        return self if obj is None else getattr(getattr(obj, self.layer), self.name)
+
+    def __set__(self, obj, value):
+        setattr(getattr(obj, self.layer), self.name, value)
+
+
 class ScannerClient:
     """Host client of one scanner (module docstring).
 
@@ -407,7 +276,26 @@ class ScannerClient:
         Host-side latency added to every computed reply timeout, s.
     write_timeout_s : float
         Longest a write may block (a port that does not drain is a lost link), s.
+
+    Attributes
+    ----------
+    link : SerialLink
+        The link layer (``port``, ``baud``, ``rs485``, ``write_timeout_s`` and ``stats`` are its).
+    transaction : Transaction
+        The transaction layer (``address``, ``timeout_s``, ``max_retries``, ``slack_s`` and
+        ``info`` are its).
     """
+
+    port = _Layer("link")
+    baud = _Layer("link")
+    rs485 = _Layer("link")
+    write_timeout_s = _Layer("link")
+    stats = _Layer("link")
+    address = _Layer("transaction")
+    timeout_s = _Layer("transaction")
+    max_retries = _Layer("transaction")
+    slack_s = _Layer("transaction")
+    info = _Layer("transaction")
 
     def __init__(self, port: str, *, baud: int = 115200, address: int = 1, rs485=False,
                  timeout_s: float | None = None, max_retries: int = _MAX_RETRIES, slack_s: float = 0.1,
@@ -422,89 +310,23 @@ class ScannerClient:
             raise ValueError(f"timeout_s must be > 0 or None; got {timeout_s!r}")
         if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
             raise ValueError(f"max_retries must be an integer ≥ 0; got {max_retries!r}")
-        self.port = str(port)
-        self.baud = int(baud)
-        self.address = address
-        self.rs485 = rs485
-        self.timeout_s = timeout_s
-        self.max_retries = max_retries
-        self.slack_s = float(slack_s)
-        self.write_timeout_s = float(write_timeout_s)
-        self.stats = LinkStats()
-        self.info: DeviceInfo | None = None
-        self._ser = None
-        self._fd = None
-        self._dec = MessageDecoder(address=HOST_ADDRESS)
-        self._tracker = SequenceTracker()
-        self._seq = 0
-        self._sync_pending = True
-        self._items: deque = deque()        # decoded, not yet examined
-        # stream messages (profile, scan_done, error) not yet consumed; bounded (an overflow drops
-        # the oldest, which the stream then sees as a gap and asks for again)
-        self._inbox: deque = deque(maxlen=_INBOX_MAX)
-        self._refused: VersionMismatchError | None = None
-        self._restart_seen = False
-        self._scanning = False
-        self._frame_end_t = 0.0
-        self._good_t = 0.0
-        self._attempt_good = 0
-        self._attempt_bad = 0
-        self._other_src: set = set()
+        self.link = SerialLink(port, baud=baud, rs485=rs485, write_timeout_s=write_timeout_s)
+        self.transaction = Transaction(self.link, address=address, timeout_s=timeout_s, max_retries=max_retries,
+                                       slack_s=slack_s)
 
     # ------------------------------------------------------------------ port
     def open(self) -> "ScannerClient":
         """Open the port (idempotent). Raises `PortOpenError`."""
-        if self._ser is not None:
-            return self
-        import serial
-
-        try:
-            ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0,
-                                        write_timeout=self.write_timeout_s, do_not_open=True)
-            if self.rs485:
-                import serial.rs485
-
-                if isinstance(self.rs485, serial.rs485.RS485Settings):
-                    ser.rs485_mode = self.rs485
-                else:
-                    ser.rs485_mode = serial.rs485.RS485Settings(rts_level_for_tx=True, rts_level_for_rx=False,
-                                                                delay_before_rx=10.0 / self.baud)
-            ser.open()
-        except (serial.SerialException, OSError, ValueError) as e:
-            raise PortOpenError(f"cannot open {self.port!r} at {self.baud} baud: {e} (check the device path or URL, "
-                                "that no other program holds the port, and your permissions"
-                                + (", and that the adapter supports kernel RS-485 mode" if self.rs485 else "")
-                                + ")") from None
-        fd = None
-        try:
-            fd = ser.fileno()
-            select.select([fd], [], [], 0)
-        except (AttributeError, OSError, ValueError, TypeError, serial.SerialException):
-            fd = None
-        if fd is None:
-            ser.timeout = _POLL_S
-        self._ser, self._fd = ser, fd
-        self._dec.reset()
-        self._tracker.reset()
-        self._items.clear()
-        self._inbox.clear()
-        self._sync_pending = True
-        self._seq = 0
-        self._scanning = False
+        self.transaction.open()
         return self
 
     def close(self) -> None:
         """Close the port (idempotent); the statistics and device info are kept."""
-        ser, self._ser, self._fd = self._ser, None, None
-        if ser is not None:
-            try:
-                ser.close()
-            except Exception:  # noqa: BLE001 - a port that fails to close is closed for us
-                pass
+        self.link.close()
 
     @property
     def is_open(self) -> bool:
-        return self._ser is not None
+        return self.link.is_open
 
     def __enter__(self):
         return self.open()
@@ -519,300 +341,30 @@ class ScannerClient:
 
     def set_baud(self, baud: int) -> None:
         """Change the port's line rate (after a ``set_params`` baud change was acknowledged)."""
-        self.baud = int(baud)
-        if self._ser is not None:
-            try:
-                self._ser.baudrate = self.baud
-            except (ValueError, OSError) as e:
-                raise LinkLostError(f"{self.port}: cannot switch to {baud} baud: {e}") from None
-
-    # ------------------------------------------------------------------ low level I/O
-    def _check_open(self):
-        if self._ser is None:
-            raise LinkLostError(f"{self.port}: the port is not open (call open() / connect())")
-        return self._ser
-
-    def _read_some(self, timeout: float) -> bytes:
-        """Bytes that arrive within ``timeout`` s (possibly none); never blocks longer."""
-        import serial
-
-        ser = self._check_open()
-        try:
-            if self._fd is not None:
-                r, _, _ = select.select([self._fd], [], [], max(0.0, timeout))
-                if not r:
-                    return b""
-                data = ser.read(_READ_CHUNK)
-            else:
-                end = time.monotonic() + max(0.0, timeout)
-                data = b""
-                while True:
-                    data = ser.read(1)
-                    if data or time.monotonic() >= end:
-                        break
-                if data:
-                    n = ser.in_waiting
-                    if n:
-                        data += ser.read(n)
-        except (serial.SerialException, OSError) as e:
-            self.close()
-            raise LinkLostError(f"{self.port}: the link failed while reading ({e}): device unplugged, connection "
-                                "closed or the other end went away") from None
-        self.stats.bytes_rx += len(data)
-        return data
-
-    def _write(self, wire: bytes) -> None:
-        import serial
-
-        ser = self._check_open()
-        if self.rs485 and self._scanning:
-            self._wait_listen_window()
-        try:
-            ser.write(wire)
-        except serial.SerialTimeoutException:
-            self.close()
-            raise LinkLostError(f"{self.port}: writing {len(wire)} bytes timed out after {self.write_timeout_s} s: "
-                                "the port does not drain (flow control, or no reader on the other end)") from None
-        except (serial.SerialException, OSError) as e:
-            self.close()
-            raise LinkLostError(f"{self.port}: the link failed while writing ({e})") from None
-        self.stats.bytes_tx += len(wire)
-
-    def _wait_listen_window(self) -> None:
-        """Half-duplex during a scan: start a frame only in the device's listen window, i.e. right
-        after one of its frames ended (and 3 character times of idle bus, §5)."""
-        t_char = 10.0 / self.baud
-        limit = time.monotonic() + wire_time_s(self._max_profile_wire(), self.baud) + 0.05
-        while time.monotonic() < limit:
-            if time.monotonic() - self._frame_end_t < 0.002 and self._dec.pending_bytes == 0:
-                break
-            self._pump(min(limit, time.monotonic() + 0.05), lambda m: False)
-        time.sleep(_TURNAROUND_CHARS * t_char)
-
-    def _max_profile_wire(self) -> int:
-        n = self.info.image_height_px if self.info is not None else None
-        return max_reply_wire_bytes("retransmit_profile", n_rows=n)
-
-    def _next_seq(self) -> tuple:
-        seq = self._seq
-        self._seq = (self._seq + 1) % 65536
-        flags = 0
-        if self._sync_pending:
-            flags |= FrameFlag.SYNC
-            self._sync_pending = False
-        return seq, int(flags)
+        self.link.set_baud(baud)
 
     def reply_timeout_s(self, command: str) -> float:
         """The reply timeout of one attempt of ``command`` (module docstring), s."""
-        if self.timeout_s is not None:
-            return self.timeout_s
-        spec = message_spec(command)
-        info = self.info
-        longest = max_reply_wire_bytes(command, n_rows=info.image_height_px if info else None,
-                                       chunk_bytes=info.max_chunk_bytes if info else None)
-        t = spec.reply_deadline_ms / 1e3 + wire_time_s(longest, self.baud) + _MARGIN_S + self.slack_s
-        if self._scanning:
-            t += wire_time_s(self._max_profile_wire(), self.baud)
-        return t
-
-    # ------------------------------------------------------------------ receiving
-    def _examine(self, item):
-        """Account for one decoded item; return a Message that may be a reply, else None."""
-        now = time.monotonic()
-        if isinstance(item, BadFrame):
-            k = item.kind.value
-            self.stats.bad_frames[k] = self.stats.bad_frames.get(k, 0) + 1
-            self._attempt_bad += 1
-            if item.kind is BadFrameKind.BAD_VERSION and item.frame is not None and item.frame.src == self.address:
-                self._version_refusal(item.frame.version >> 4, item.frame.version & 0x0F,
-                                      f"a {item.size_bytes}-byte frame (message id 0x{item.frame.msg_id:02X})")
-            return None
-        m: Message = item
-        if m.src != self.address:
-            self.stats.other_address += 1
-            self._other_src.add(m.src)
-            return None
-        self._attempt_good += 1
-        self._good_t = now
-        ev = self._tracker.update(m.seq, sync=bool(m.flags & FrameFlag.SYNC))
-        if ev.kind == "gap":
-            self.stats.seq_lost += ev.lost
-        elif ev.kind == "reset":
-            self._restart_seen = True
-            self.stats.restarts += 1
-        if m.name == "profile" and not (m.flags & FrameFlag.REPLAY):
-            self._inbox.append(m)
-            return None
-        if m.name in ("scan_done", "error"):
-            self._inbox.append(m)
-            return None
-        return m
-
-    def _version_refusal(self, major: int, minor: int, what: str):
-        serial_no = self.info.serial_number if self.info is not None else "unknown (it never identified in 1.x)"
-        err = VersionMismatchError(
-            f"{self.port} address {self.address} speaks protocol {major}.{minor} (seen in {what}); this host speaks "
-            f"{PROTOCOL_MAJOR}.{PROTOCOL_MINOR}. Major versions are incompatible: upgrade the older side (device "
-            f"serial number {serial_no}). No further command is sent to this device.",
-            f"{major}.{minor}", f"{PROTOCOL_MAJOR}.{PROTOCOL_MINOR}")
-        self._refused = err
-        raise err
-
-    def _pump(self, deadline: float, match, *, until_inbox: bool = False):
-        """Read and examine until ``match(message)`` is true (return it), until a stream message
-        is queued (``until_inbox``; return None) or until ``deadline`` (return None)."""
-        while True:
-            while self._items:
-                m = self._examine(self._items.popleft())
-                if m is not None:
-                    if match(m):
-                        return m
-                    if m.name == "profile":                 # a late REPLAY nobody waits for
-                        self._inbox.append(m)
-                if until_inbox and self._inbox:
-                    return None
-            if until_inbox and self._inbox:
-                return None
-            now = time.monotonic()
-            if now >= deadline:
-                return None
-            data = self._read_some(deadline - now)
-            if data:
-                items = self._dec.feed(data)
-                if items and self._dec.pending_bytes == 0:
-                    self._frame_end_t = time.monotonic()
-                self._items.extend(items)
-
-    def _next_stream_message(self, timeout: float):
-        """The next stream message (profile / scan_done / error) within ``timeout`` s, or None."""
-        if not self._inbox:
-            self._pump(time.monotonic() + timeout, lambda m: False, until_inbox=True)
-        return self._inbox.popleft() if self._inbox else None
-
-    def _latest_streamed_index(self) -> int:
-        """Highest profile index among the stream frames received and not yet consumed (−1: none)."""
-        self._pump(time.monotonic(), lambda m: False)          # take in what has arrived, without waiting
-        return max((m.profile.index for m in self._inbox if m.name == "profile"), default=-1)
+        return self.transaction.reply_timeout_s(command)
 
     def drain_stream(self) -> list:
         """Take every stream message (profile, scan_done, error) received and not yet consumed."""
-        out = list(self._inbox)
-        self._inbox.clear()
-        return out
+        return self.transaction.drain_stream()
 
-    # ------------------------------------------------------------------ commands
-    def _describe_silence(self, command: str, attempts: int, t: float) -> str:
-        extra = ""
-        if self._other_src:
-            extra = f"; frames from device address(es) {sorted(self._other_src)} were heard — is the address right?"
-        return (f"no answer from {self.port} (device address {self.address}, {self.baud} baud) to {command} within "
-                f"{t:.3f} s, {attempts} attempts: check cable, baud rate and address{extra}")
-
+    # ------------------------------------------------------------------ transactions
     def command(self, name: str, fields: dict | None = None, *, match=None, timeout_s: float | None = None,
                 retries: int | None = None) -> Message:
-        """Send a command and return its reply (stop-and-wait with retries; module docstring).
-
-        Parameters
-        ----------
-        name : str
-            Command name (``"get_status"`` …).
-        fields : dict, optional
-            Its fields.
-        match : callable, optional
-            Extra test a candidate reply must pass (used for ``retransmit_profile``).
-        timeout_s : float, optional
-            Per-attempt timeout (default `reply_timeout_s`).
-        retries : int, optional
-            Default ``max_retries``.
-
-        Returns
-        -------
-        Message
-            The data reply or ``ack``.
-
-        Raises
-        ------
-        DeviceNakError
-            (or a subclass) on NAK; `VersionMismatchError` for NAK VERSION_MISMATCH.
-        NoReplyError, GarbageFloodError, LinkLostError, VersionMismatchError
-        """
-        if self._refused is not None:
-            raise self._refused
-        self._check_open()
-        spec = message_spec(name)
-        if not spec.from_host:
-            raise ValueError(f"{name} is not a command (host->device message)")
-        seq, flags = self._next_seq()
-        wire = encode_message(name, fields, seq=seq, src=HOST_ADDRESS, dst=self.address, flags=flags)
-        t_out = (timeout_s if timeout_s is not None else self.reply_timeout_s(name)) + wire_time_s(len(wire), self.baud)
-        n_attempts = 1 + (self.max_retries if retries is None else retries)
-        replies = set(spec.replies)
-        garbage_only = True
-        self.stats.commands += 1
-
-        def is_reply(m: Message) -> bool:
-            if m.name not in replies:
-                return False
-            if m.name == "profile":
-                return bool(m.flags & FrameFlag.REPLAY) and (match is None or match(m))
-            if m.fields.get("request_seq") != seq:
-                return False
-            if m.name in ("ack", "nak") and m.fields.get("request_id") != spec.msg_id:
-                return False
-            return match is None or m.name == "nak" or match(m)
-
-        for attempt in range(n_attempts):
-            if attempt:
-                self.stats.retries += 1
-                wire = encode_message(name, fields, seq=seq, src=HOST_ADDRESS, dst=self.address,
-                                      flags=flags | int(FrameFlag.RETRY))
-            self._attempt_good = self._attempt_bad = 0
-            self._write(wire)
-            m = self._pump(time.monotonic() + t_out, is_reply)
-            if m is not None:
-                if m.name == "nak":
-                    self._raise_nak(name, m)
-                return m
-            if self._attempt_good or not self._attempt_bad:
-                garbage_only = False
-        self.stats.no_reply += 1
-        self._dec.reset()
-        self._items.clear()
-        if garbage_only:
-            c = self._dec.counters
-            kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.stats.bad_frames.items()) if v)
-            raise GarbageFloodError(
-                f"{self.port}: only undecodable bytes arrived for {n_attempts * t_out:.3f} s while waiting for the "
-                f"answer to {name} ({c.bytes} bytes so far, bad frames: {kinds}): wrong baud rate ({self.baud}?), "
-                "another protocol on the line, or a very noisy link")
-        raise NoReplyError(self._describe_silence(name, n_attempts, t_out))
-
-    def _raise_nak(self, name: str, m: Message):
-        self.stats.naks += 1
-        code = ErrorCode(m["error_code"])
-        detail = m["detail"]
-        if code == ErrorCode.VERSION_MISMATCH:
-            self._version_refusal(m.version >> 4, m.version & 0x0F, f"NAK VERSION_MISMATCH to {name} ({detail})")
-        cls = _NAK_CLASSES.get(code, DeviceNakError)
-        raise cls(f"device {self._who()} refused {name}: {code.name} — {detail}", name, code, detail)
-
-    def _who(self) -> str:
-        sn = self.info.serial_number if self.info is not None else "?"
-        return f"{sn} at {self.port} address {self.address}"
+        """Send a command and return its reply: stop-and-wait with retries (`Transaction.command`,
+        which lists its parameters and errors)."""
+        return self.transaction.command(name, fields, match=match, timeout_s=timeout_s, retries=retries)
 
     def broadcast(self, name: str, fields: dict | None = None, *, repeat: int = 2) -> None:
-        """Send a broadcast command (``stop_scan``, ``laser``) to every device; none replies (§4).
+        """Send a broadcast command (``stop_scan``, ``laser``) to every device, ``repeat`` times;
+        none replies (`Transaction.broadcast`)."""
+        self.transaction.broadcast(name, fields, repeat=repeat)
 
-        Sent ``repeat`` times (twice, for safety), each a new frame.
-        """
-        if self._refused is not None:
-            raise self._refused
-        spec = message_spec(name)
-        if not spec.broadcast:
-            raise ValueError(f"{name} may not be broadcast (only {[m.name for m in TABLE.messages if m.broadcast]})")
-        for _ in range(repeat):
-            seq, flags = self._next_seq()
-            self._write(encode_message(name, fields, seq=seq, src=HOST_ADDRESS, dst=BROADCAST_ADDRESS, flags=flags))
+    def _who(self) -> str:
+        return self.transaction.who()
 
     # ------------------------------------------------------------------ the commands
     def connect(self) -> DeviceInfo:
@@ -826,7 +378,7 @@ class ScannerClient:
         if m.name != "identify_reply":
             raise UnexpectedReplyError(f"{self.port}: identify was answered by {m.name}")
         if m["protocol_major"] != PROTOCOL_MAJOR:
-            self._version_refusal(m["protocol_major"], m["protocol_minor"], "its identify_reply")
+            self.transaction.refuse_version(m["protocol_major"], m["protocol_minor"], "its identify_reply")
         self.info = DeviceInfo(
             m["serial_number"], m["firmware_version"], m["device_profile"], m["protocol_major"], m["protocol_minor"],
             m["image_width_px"], m["image_height_px"], float(m["step_deg"]), m["max_held_profiles"],
@@ -851,7 +403,7 @@ class ScannerClient:
         p = _from_fields(DeviceParams, self.command("set_params", new))
         if p.baud != self.baud:
             self.set_baud(p.baud)
-            self._sync_pending = True
+            self.transaction.sync_pending = True
             self.identify()
         if p.address != self.address:
             self.address = p.address
@@ -861,7 +413,7 @@ class ScannerClient:
         m = self.command("get_status")
         st = _from_fields(DeviceStatus, m, state=DeviceState, error_flags=ErrorFlag)
         if st.state == DeviceState.BOOT or (st.error_flags & ErrorFlag.BROWNOUT):
-            self._restart_seen = True
+            self.transaction.restart_seen = True
         return st
 
     def laser(self, on: bool) -> None:
@@ -897,13 +449,13 @@ class ScannerClient:
             if time.monotonic() >= end:
                 raise DeviceStalledError(f"device {self._who()} not IDLE after {timeout_s} s (state {st.state.name}, "
                                          f"head step {st.head_step})")
-            self._pump(time.monotonic() + poll_s, lambda m: False)
+            self.transaction.listen(poll_s)
 
     def start_scan(self, first_index: int) -> None:
         """``start_scan`` with the parameters in force; profiles are numbered from ``first_index``."""
-        self._inbox.clear()              # leftovers of an earlier scan (take them with drain_stream first)
+        self.transaction.drain_stream()   # leftovers of an earlier scan dropped (take them with drain_stream first)
         self.command("start_scan", {"first_profile_index": int(first_index)})
-        self._scanning = True
+        self.transaction.scanning = True
 
     def stop_scan(self) -> None:
         """Ask the device to stop its scan after the profile in progress (ack also when idle)."""
@@ -922,13 +474,13 @@ class ScannerClient:
         DeviceStalledError
             Still SCANNING after ``timeout_s``.
         """
-        self._scanning = True
+        self.transaction.scanning = True
         try:
             self.stop_scan()
             got = [m.profile for m in self.drain_stream() if m.name == "profile"]
             end = time.monotonic() + timeout_s
             while True:
-                m = self._next_stream_message(min(1.0, max(0.0, end - time.monotonic())))
+                m = self.transaction.next_stream_message(min(1.0, max(0.0, end - time.monotonic())))
                 if m is None:
                     if self.get_status().state != DeviceState.SCANNING:
                         return got
@@ -940,7 +492,7 @@ class ScannerClient:
                 elif m.name == "scan_done":
                     return got
         finally:
-            self._scanning = False
+            self.transaction.scanning = False
 
     def retransmit_profile(self, index: int) -> ProfileRecord:
         """A held profile sent again (REPLAY); `ProfileNotHeldError` if it left the hold buffer."""
@@ -1027,10 +579,10 @@ class ScannerClient:
         PortOpenError, NoReplyError, GarbageFloodError, VersionMismatchError
             The last failure, if no rate worked.
         """
-        if self._refused is not None:
-            raise self._refused
+        if self.transaction.refused is not None:
+            raise self.transaction.refused
         self.stats.reconnects += 1
-        order = [self.baud] + [b for b in (bauds or STANDARD_BAUDS) if b != self.baud]
+        order = self.link.reconnect_bauds(bauds)
         last = None
         for b in order:
             self.close()
@@ -1040,22 +592,19 @@ class ScannerClient:
                 return self.identify()
             except (NoReplyError, GarbageFloodError, LinkLostError) as e:
                 last = e
-                if self._fd is not None and self._is_virtual_port():
+                if self.link.is_virtual:
                     break                       # a pty or socket has no baud rate to try
         self.baud = order[0]
         raise last
 
-    def _is_virtual_port(self) -> bool:
-        return "://" in self.port or self.port.startswith("/dev/pts/")
-
     def acknowledge_restart(self) -> None:
         """Forget a seen device restart (after the caller handled it)."""
-        self._restart_seen = False
+        self.transaction.restart_seen = False
 
     @property
     def restart_seen(self) -> bool:
         """The device restarted since the last `acknowledge_restart` (SYNC frame, BOOT, BROWNOUT)."""
-        return self._restart_seen
+        return self.transaction.restart_seen
 
     # ------------------------------------------------------------------ scans
     def scan_stream(self, first_index: int, n_profiles: int | None = None, *, start: bool = True,
@@ -1064,8 +613,8 @@ class ScannerClient:
         if start:
             self.start_scan(first_index)
         else:
-            self._scanning = True
-        self._restart_seen = False          # the device accepted the scan: a restart from now on is news
+            self.transaction.scanning = True
+        self.transaction.restart_seen = False          # the device accepted the scan: a restart from now on is news
         return ScanStream(self, first_index, n_profiles, stall_timeout_s=stall_timeout_s)
 
 
@@ -1129,7 +678,7 @@ class ScanStream:
                 while self.missing:
                     idx = next(iter(self.missing))
                     del self.missing[idx]
-                    latest = max(self.expected - 1, c._latest_streamed_index())
+                    latest = max(self.expected - 1, c.transaction.latest_streamed_index())
                     if held is not None and idx <= latest + 1 - held:
                         # the device holds its last `held` profiles; it has sent `latest` and is
                         # sending the next one while our request travels (it answers after that
@@ -1152,7 +701,7 @@ class ScanStream:
                 if c.restart_seen:
                     raise DeviceRestartedError(f"device {c._who()} restarted during the scan (SYNC frame / BOOT): the "
                                                f"scan is lost from index {self.expected}")
-                m = c._next_stream_message(self._silence_s())
+                m = c.transaction.next_stream_message(self._silence_s())
                 if m is None:
                     st = c.get_status()
                     if st.state == DeviceState.BOOT:
@@ -1202,4 +751,4 @@ class ScanStream:
                 elif m.name == "error":
                     yield DeviceErrorReport(ErrorCode(m["error_code"]), ErrorFlag(m["error_flags"]), m["detail"])
         finally:
-            c._scanning = False
+            c.transaction.scanning = False
