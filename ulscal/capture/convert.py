@@ -111,16 +111,9 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     import time
     import warnings
 
-    import numpy as np
-    from tqdm import tqdm
-
-    from ulscal.calib.calfile import read_calibration
-    from ulscal.calib.errors import SerialNumberMismatch
-    from ulscal.capture.errors import CalibrationChecksumMismatch, RawCaptureError
-    from ulscal.capture.rawfile import iter_profiles, read_header
+    from ulscal.capture.errors import RawCaptureError
+    from ulscal.capture.rawfile import read_header
     from ulscal.io.clouds import write_cloud_chunks
-    from ulscal.optics.water import Water
-    from ulscal.scanner.assemble import ScannerModel, assemble_scan
 
     if isinstance(chunk_profiles, bool) or not isinstance(chunk_profiles, int) or chunk_profiles < 1:
         raise ValueError(f"chunk_profiles must be an integer ≥ 1; got {chunk_profiles!r}")
@@ -129,72 +122,23 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     out = check_cloud_path(out_path)
     refuse_overwriting_convert_inputs(out, [("the input capture", src), ("the calibration file --cal", cal_path)])
     header = read_header(src)
-    try:
-        cal = read_calibration(cal_path, expect_serial=header.serial_number)
-    except SerialNumberMismatch as e:
-        raise SerialNumberMismatch(f"{e} — the capture {src} was taken by {header.serial_number!r}") from None
+    cal, calibration_note = _capture_calibration(src, cal_path, header, allow_other_calibration)
     notes = []
 
     def note(msg):
         notes.append(msg)
         warnings.warn(msg, ConvertWarning, stacklevel=3)
 
-    recorded = header.calibration_checksum
-    if recorded is None:
-        note(f"{src} does not record the calibration it was captured with; converting with {cal_path} "
-             f"({(cal.checksum or '')[:16]}…)")
-    elif recorded != cal.checksum:
-        msg = (f"{cal_path} (checksum {(cal.checksum or '')[:16]}…) is not the calibration {src} was captured with "
-               f"(checksum {recorded[:16]}…)")
-        if not allow_other_calibration:
-            raise CalibrationChecksumMismatch(f"{msg}: use that calibration file, or allow this one explicitly "
-                                              "(--allow-other-calibration / allow_other_calibration=True), e.g. to "
-                                              "reprocess with a newer calibration of the same scanner")
-        note(f"{msg}; converting with it as allowed")
-    water = Water(header.temperature_c if temperature_c is None else temperature_c,
-                  header.salinity_psu if salinity_psu is None else salinity_psu)
-    n_water = water.refractive_index(cal.to_dict()["laser"]["wavelength_nm"])
-    model = ScannerModel.from_calibration(cal, n_water)
+    if calibration_note is not None:
+        note(calibration_note)
+    water, n_water, model = _scanner_model(cal, header, temperature_c, salinity_psu)
     if model.blur is None and blur_correction:
         note(f"{cal_path} has no 'optics' section (lens PSF, f-number, focus): the stripe columns are not corrected "
              "for the along-stripe blur (ulscal.laser.blur), so points where the laser grazes a curved surface "
              "read up to ≈ 0.3 px off (spheres ≈ 0.5 mm large in diameter on uls100)")
-
-    parts = []                          # one dict of per-point arrays per chunk: the output cloud
-    t_read = t_tri = 0.0
-    n_prof = n_pts = 0
-    stream = iter_profiles(src, chunk_profiles=chunk_profiles)
-    bar = tqdm(total=header.plan.n_profiles or None, unit="profile", desc="converting", disable=not progress,
-               file=sys.stderr)
-    try:
-        it = iter(stream)
-        while True:
-            ta = time.perf_counter()
-            chunk = next(it, None)
-            tb = time.perf_counter()
-            t_read += tb - ta
-            if chunk is None:
-                break
-            cloud = assemble_scan(model, [rec.as_assembly_tuple() for rec in chunk],
-                                  compensate_backlash=compensate_backlash, blur_correction=blur_correction)
-            index = np.fromiter((rec.index for rec in chunk), dtype=np.int64, count=len(chunk))
-            start = np.cumsum([0] + [rec.n_rows for rec in chunk[:-1]])
-            flat = start[cloud.frame] + cloud.row_px.astype(np.int64)
-            if cloud.p_body.shape[0]:
-                parts.append({"xyz": cloud.p_body,
-                              "intensity": np.concatenate([rec.peak_dn for rec in chunk])[flat],
-                              "range_m": cloud.range_m, "sigma_m": cloud.sigma_m, "frame": index[cloud.frame],
-                              "row_px": cloud.row_px,
-                              "quality": np.concatenate([rec.quality for rec in chunk])[flat]})
-            t_tri += time.perf_counter() - tb
-            n_prof += len(chunk)
-            n_pts += int(cloud.p_body.shape[0])
-            bar.update(len(chunk))
-            bar.set_postfix_str(f"{n_pts / max(time.perf_counter() - t_start, 1e-9):,.0f} points/s")
-    finally:
-        bar.close()
-        stream.close()
-    s = stream.summary
+    parts, n_prof, n_pts, t_read, t_tri, s = _triangulate_capture(
+        src, header, model, chunk_profiles, compensate_backlash=compensate_backlash,
+        blur_correction=blur_correction, progress=progress, t_start=t_start)
     if n_prof == 0:
         raise RawCaptureError(f"{src}: no complete profile to convert ({'; '.join(s.problems) or 'the capture is empty'})")
     if s.missing:
@@ -215,12 +159,142 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
         "input": str(src), "output": str(out), "meta": meta, "n_points": n_pts, "n_profiles": n_prof,
         "n_planned": header.plan.n_profiles, "n_missing": len(s.missing), "duplicates": sorted(set(s.duplicates)),
         "torn_bytes": s.torn_bytes, "damaged": [d.to_dict() for d in s.damaged],
-        "calibration_checksum": cal.checksum, "capture_calibration_checksum": recorded,
+        "calibration_checksum": cal.checksum, "capture_calibration_checksum": header.calibration_checksum,
         "water": meta["water"], "chunk_profiles": chunk_profiles,
         "timings_s": {"read": t_read, "triangulate": t_tri, "write": t_write, "total": total},
         "triangulated_points_per_s": n_pts / t_tri if t_tri > 0 else None,
         "warnings": notes + list(s.problems),
     }
+
+
+def _capture_calibration(src: Path, cal_path, header, allow_other_calibration: bool):
+    """Read the calibration ``cal_path`` for the capture ``src`` and check it against the
+    capture's ``header`` (`ulscal.capture.rawfile.CaptureHeader`): the device's serial number
+    and the calibration checksum recorded at capture time.
+
+    Returns
+    -------
+    (Calibration, str or None)
+        The calibration, and the `ConvertWarning` message to issue (the capture records no
+        checksum, or another calibration is allowed), else None.
+
+    Raises
+    ------
+    SerialNumberMismatch
+        The calibration belongs to another device.
+    CalibrationChecksumMismatch
+        Another calibration than the capture's, without ``allow_other_calibration``.
+    """
+    from ulscal.calib.calfile import read_calibration
+    from ulscal.calib.errors import SerialNumberMismatch
+    from ulscal.capture.errors import CalibrationChecksumMismatch
+
+    try:
+        cal = read_calibration(cal_path, expect_serial=header.serial_number)
+    except SerialNumberMismatch as e:
+        raise SerialNumberMismatch(f"{e} — the capture {src} was taken by {header.serial_number!r}") from None
+    recorded = header.calibration_checksum
+    if recorded is None:
+        return cal, (f"{src} does not record the calibration it was captured with; converting with {cal_path} "
+                     f"({(cal.checksum or '')[:16]}…)")
+    if recorded != cal.checksum:
+        msg = (f"{cal_path} (checksum {(cal.checksum or '')[:16]}…) is not the calibration {src} was captured with "
+               f"(checksum {recorded[:16]}…)")
+        if not allow_other_calibration:
+            raise CalibrationChecksumMismatch(f"{msg}: use that calibration file, or allow this one explicitly "
+                                              "(--allow-other-calibration / allow_other_calibration=True), e.g. to "
+                                              "reprocess with a newer calibration of the same scanner")
+        return cal, f"{msg}; converting with it as allowed"
+    return cal, None
+
+
+def _scanner_model(cal, header, temperature_c, salinity_psu):
+    """The water of the conversion (°C, PSU; the capture ``header``'s where not given), its
+    refractive index at the laser's wavelength and the `ScannerModel` of ``cal`` in it."""
+    from ulscal.optics.water import Water
+    from ulscal.scanner.assemble import ScannerModel
+
+    water = Water(header.temperature_c if temperature_c is None else temperature_c,
+                  header.salinity_psu if salinity_psu is None else salinity_psu)
+    n_water = water.refractive_index(cal.to_dict()["laser"]["wavelength_nm"])
+    return water, n_water, ScannerModel.from_calibration(cal, n_water)
+
+
+def _triangulate_capture(src: Path, header, model, chunk_profiles: int, *, compensate_backlash: bool,
+                         blur_correction: bool, progress: bool, t_start: float):
+    """Read the capture ``src`` ``chunk_profiles`` profiles at a time and triangulate each chunk
+    (`ulscal.scanner.assemble.assemble_scan`), with a tqdm bar (rate since ``t_start``, s).
+
+    Returns
+    -------
+    parts : list of dict
+        The output cloud, one dict of per-point arrays per chunk with points (`_chunk_points`).
+    n_profiles, n_points : int
+        Profiles read, points triangulated.
+    read_s, triangulate_s : float
+        Time spent reading and triangulating, s.
+    summary : CaptureSummary
+        The reader's summary (missing profiles, damage), complete.
+    """
+    import time
+
+    from tqdm import tqdm
+
+    from ulscal.capture.rawfile import iter_profiles
+    from ulscal.scanner.assemble import assemble_scan
+
+    parts = []                          # one dict of per-point arrays per chunk: the output cloud
+    t_read = t_tri = 0.0
+    n_prof = n_pts = 0
+    stream = iter_profiles(src, chunk_profiles=chunk_profiles)
+    bar = tqdm(total=header.plan.n_profiles or None, unit="profile", desc="converting", disable=not progress,
+               file=sys.stderr)
+    try:
+        it = iter(stream)
+        while True:
+            ta = time.perf_counter()
+            chunk = next(it, None)
+            tb = time.perf_counter()
+            t_read += tb - ta
+            if chunk is None:
+                break
+            cloud = assemble_scan(model, [rec.as_assembly_tuple() for rec in chunk],
+                                  compensate_backlash=compensate_backlash, blur_correction=blur_correction)
+            part = _chunk_points(chunk, cloud)
+            if part is not None:
+                parts.append(part)
+            t_tri += time.perf_counter() - tb
+            n_prof += len(chunk)
+            n_pts += int(cloud.p_body.shape[0])
+            bar.update(len(chunk))
+            bar.set_postfix_str(f"{n_pts / max(time.perf_counter() - t_start, 1e-9):,.0f} points/s")
+    finally:
+        bar.close()
+        stream.close()
+    return parts, n_prof, n_pts, t_read, t_tri, stream.summary
+
+
+def _chunk_points(chunk, cloud):
+    """The per-point arrays of one chunk's ``cloud`` (`assemble_scan` of the profile records
+    ``chunk``), or None when it has no point.
+
+    Returns
+    -------
+    dict or None
+        ``xyz`` (n, 3) m, body frame; ``intensity`` (n,) DN and ``quality`` (n,) uint8, the
+        stripe row's peak and quality bits; ``range_m``, ``sigma_m`` (n,) m; ``frame`` (n,), the
+        profile index; ``row_px`` (n,).
+    """
+    import numpy as np
+
+    index = np.fromiter((rec.index for rec in chunk), dtype=np.int64, count=len(chunk))
+    start = np.cumsum([0] + [rec.n_rows for rec in chunk[:-1]])
+    flat = start[cloud.frame] + cloud.row_px.astype(np.int64)
+    if not cloud.p_body.shape[0]:
+        return None
+    return {"xyz": cloud.p_body, "intensity": np.concatenate([rec.peak_dn for rec in chunk])[flat],
+            "range_m": cloud.range_m, "sigma_m": cloud.sigma_m, "frame": index[cloud.frame],
+            "row_px": cloud.row_px, "quality": np.concatenate([rec.quality for rec in chunk])[flat]}
 
 
 def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_psu=None, blur_correction=True,

@@ -833,6 +833,134 @@ def _trials_needed(n_inliers: int, n_points: int, min_samples: int, confidence: 
     return math.inf if denom == 0.0 else math.log1p(-confidence) / denom
 
 
+def _ransac_arguments(p, residual_threshold_m, min_samples, max_trials, confidence, reselect, min_inliers):
+    """Check the arguments of `ransac` (``p``: the points, shape (N, D)); raise `ShapeError` or
+    `ValueError`, else return ``(min_samples, max_trials, min_inliers)`` as ints."""
+    if p.ndim != 2:
+        raise ShapeError(f"points must have shape (N, D); got {p.shape}")
+    if not (np.isfinite(residual_threshold_m) and residual_threshold_m > 0):
+        raise ValueError(f"residual_threshold_m must be finite and > 0; got {residual_threshold_m}")
+    if int(min_samples) != min_samples or min_samples < 1:
+        raise ValueError(f"min_samples must be a positive integer; got {min_samples}")
+    if int(max_trials) != max_trials or max_trials < 1:
+        raise ValueError(f"max_trials must be a positive integer; got {max_trials}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1); got {confidence}")
+    if reselect < 0:
+        raise ValueError(f"reselect must be ≥ 0; got {reselect}")
+    min_samples, max_trials = int(min_samples), int(max_trials)
+    min_inliers = min_samples + 1 if min_inliers is None else int(min_inliers)
+    if min_inliers < min_samples:
+        raise ValueError(f"min_inliers ({min_inliers}) must be ≥ min_samples ({min_samples})")
+    return min_samples, max_trials, min_inliers
+
+
+def _ransac_unusable_points(p: np.ndarray, min_inliers: int) -> FitFailure | None:
+    """A `FitFailure` when the points ``p`` (N, D) are too few for a consensus or not all
+    finite, else None."""
+    n = p.shape[0]
+    if n < min_inliers:
+        return FitFailure(f"RANSAC needs at least {min_inliers} points; got {n}", n_points=n)
+    if not np.all(np.isfinite(p)):
+        bad_rows = int(np.count_nonzero(~np.isfinite(p).all(axis=1)))
+        return FitFailure(
+            f"RANSAC: {bad_rows} of {n} points hold NaN or infinite coordinates; remove them first",
+            n_points=n,
+        )
+    return None
+
+
+def _ransac_consensus(
+    p: np.ndarray,
+    fit_fn: Callable,
+    thr: float,
+    min_samples: int,
+    max_trials: int,
+    confidence: float,
+    min_inliers: int,
+    rng: np.random.Generator,
+) -> tuple[int, np.ndarray] | FitFailure:
+    """The sampling phase of `ransac`: the largest consensus of the minimal-sample models.
+
+    Parameters
+    ----------
+    p : ndarray, shape (N, D)
+        Finite points (m).
+    thr : float
+        Largest ``|residual|`` of an inlier (m).
+    rng : numpy.random.Generator
+        One ``rng.choice(N, size=min_samples, replace=False)`` is drawn per trial.
+
+    Returns
+    -------
+    (int, ndarray of bool, shape (N,)) or FitFailure
+        The best model's inlier count and mask; a `FitFailure` when every sample was degenerate
+        or the best consensus has fewer than ``min_inliers`` points.
+    """
+    n = p.shape[0]
+    best_count, best_ssr, best_mask = -1, math.inf, None
+    needed, trials, n_degenerate = math.inf, 0, 0
+    while trials < max_trials and trials < needed:
+        trials += 1
+        sample = rng.choice(n, size=min_samples, replace=False)
+        model = fit_fn(p[sample])
+        if not model:
+            n_degenerate += 1
+            continue
+        r = np.abs(np.asarray(model.residuals(p)))
+        mask = r <= thr
+        count = int(np.count_nonzero(mask))
+        ssr = float(np.sum(r[mask] ** 2))
+        if count > best_count or (count == best_count and ssr < best_ssr):
+            best_count, best_ssr, best_mask = count, ssr, mask
+            needed = _trials_needed(count, n, min_samples, confidence)
+
+    if best_mask is None:
+        return FitFailure(
+            f"RANSAC: all {trials} samples of {min_samples} points were degenerate", n_points=n
+        )
+    if best_count < min_inliers:
+        return FitFailure(
+            f"RANSAC found no consensus: the best of {trials - n_degenerate} models "
+            f"({n_degenerate} degenerate samples skipped) had {best_count} inliers "
+            f"within {thr:.3g} m, fewer than min_inliers={min_inliers}",
+            n_points=n,
+        )
+    return best_count, best_mask
+
+
+def _ransac_refit(
+    p: np.ndarray,
+    fit_fn: Callable,
+    thr: float,
+    mask: np.ndarray,
+    n_consensus: int,
+    min_inliers: int,
+    reselect: int,
+):
+    """The refit phase of `ransac`: least squares on the consensus ``mask`` (bool, shape (N,)) of
+    the points ``p`` (N, D), then up to ``reselect`` rounds of inlier re-selection (``thr``, m).
+
+    Returns ``(model, mask)``, the last model and the inliers it was fitted to, or a
+    `FitFailure` when the first refit fails.
+    """
+    model = fit_fn(p[mask])
+    if not model:
+        why = getattr(model, "message", repr(model))
+        return FitFailure(
+            f"RANSAC: refit on the {n_consensus} consensus inliers failed: {why}", n_points=p.shape[0]
+        )
+    for _ in range(reselect):
+        new_mask = np.abs(np.asarray(model.residuals(p))) <= thr
+        if np.array_equal(new_mask, mask) or np.count_nonzero(new_mask) < min_inliers:
+            break
+        new_model = fit_fn(p[new_mask])
+        if not new_model:
+            break
+        model, mask = new_model, new_mask
+    return model, mask
+
+
 def ransac(
     points,
     fit_fn: Callable,
@@ -895,77 +1023,22 @@ def ransac(
         If a numeric argument is out of range.
     """
     p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2:
-        raise ShapeError(f"points must have shape (N, D); got {p.shape}")
-    if not (np.isfinite(residual_threshold_m) and residual_threshold_m > 0):
-        raise ValueError(f"residual_threshold_m must be finite and > 0; got {residual_threshold_m}")
-    if int(min_samples) != min_samples or min_samples < 1:
-        raise ValueError(f"min_samples must be a positive integer; got {min_samples}")
-    if int(max_trials) != max_trials or max_trials < 1:
-        raise ValueError(f"max_trials must be a positive integer; got {max_trials}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1); got {confidence}")
-    if reselect < 0:
-        raise ValueError(f"reselect must be ≥ 0; got {reselect}")
-    min_samples, max_trials = int(min_samples), int(max_trials)
-    min_inliers = min_samples + 1 if min_inliers is None else int(min_inliers)
-    if min_inliers < min_samples:
-        raise ValueError(f"min_inliers ({min_inliers}) must be ≥ min_samples ({min_samples})")
-    n = p.shape[0]
-    if n < min_inliers:
-        return FitFailure(f"RANSAC needs at least {min_inliers} points; got {n}", n_points=n)
-    if not np.all(np.isfinite(p)):
-        bad_rows = int(np.count_nonzero(~np.isfinite(p).all(axis=1)))
-        return FitFailure(
-            f"RANSAC: {bad_rows} of {n} points hold NaN or infinite coordinates; remove them first",
-            n_points=n,
-        )
+    min_samples, max_trials, min_inliers = _ransac_arguments(
+        p, residual_threshold_m, min_samples, max_trials, confidence, reselect, min_inliers
+    )
+    unusable = _ransac_unusable_points(p, min_inliers)
+    if unusable is not None:
+        return unusable
     rng = np.random.default_rng(rng)
     thr = float(residual_threshold_m)
-
-    best_count, best_ssr, best_mask = -1, math.inf, None
-    needed, trials, n_degenerate = math.inf, 0, 0
-    while trials < max_trials and trials < needed:
-        trials += 1
-        sample = rng.choice(n, size=min_samples, replace=False)
-        model = fit_fn(p[sample])
-        if not model:
-            n_degenerate += 1
-            continue
-        r = np.abs(np.asarray(model.residuals(p)))
-        mask = r <= thr
-        count = int(np.count_nonzero(mask))
-        ssr = float(np.sum(r[mask] ** 2))
-        if count > best_count or (count == best_count and ssr < best_ssr):
-            best_count, best_ssr, best_mask = count, ssr, mask
-            needed = _trials_needed(count, n, min_samples, confidence)
-
-    if best_mask is None:
-        return FitFailure(
-            f"RANSAC: all {trials} samples of {min_samples} points were degenerate", n_points=n
-        )
-    if best_count < min_inliers:
-        return FitFailure(
-            f"RANSAC found no consensus: the best of {trials - n_degenerate} models "
-            f"({n_degenerate} degenerate samples skipped) had {best_count} inliers "
-            f"within {thr:.3g} m, fewer than min_inliers={min_inliers}",
-            n_points=n,
-        )
-    mask = best_mask
-    model = fit_fn(p[mask])
-    if not model:
-        why = getattr(model, "message", repr(model))
-        return FitFailure(
-            f"RANSAC: refit on the {best_count} consensus inliers failed: {why}", n_points=n
-        )
-    for _ in range(reselect):
-        new_mask = np.abs(np.asarray(model.residuals(p))) <= thr
-        if np.array_equal(new_mask, mask) or np.count_nonzero(new_mask) < min_inliers:
-            break
-        new_model = fit_fn(p[new_mask])
-        if not new_model:
-            break
-        model, mask = new_model, new_mask
+    consensus = _ransac_consensus(p, fit_fn, thr, min_samples, max_trials, confidence, min_inliers, rng)
+    if isinstance(consensus, FitFailure):
+        return consensus
+    best_count, best_mask = consensus
+    refit = _ransac_refit(p, fit_fn, thr, best_mask, best_count, min_inliers, reselect)
+    if isinstance(refit, FitFailure):
+        return refit
+    model, mask = refit
     names = {f.name for f in fields(model)} if is_dataclass(model) else set()
     if not {"inlier_mask", "n_inliers"} <= names:
         raise TypeError("fit_fn must return a dataclass with fields inlier_mask and n_inliers")

@@ -37,7 +37,8 @@ centres):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
+from typing import NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -319,6 +320,132 @@ def _reference_track(u0, ref_ok, R: int, min_rows: int):
     return med, has
 
 
+def _checked_options(method, fir_order, half_window_px, max_peaks, cog_floor_frac) -> tuple[int, int]:
+    """Check the detector options of `detect_stripe` (`ValueError`); ``(half_window_px,
+    max_peaks)`` as ints."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    if fir_order not in (4, 8):
+        raise ValueError(f"fir_order must be 4 or 8; got {fir_order!r}")
+    hw = int(half_window_px)
+    if hw < 1:
+        raise ValueError(f"half_window_px must be ≥ 1; got {half_window_px!r}")
+    K = int(max_peaks)
+    if K < 1:
+        raise ValueError(f"max_peaks must be ≥ 1; got {max_peaks!r}")
+    if not 0.0 <= cog_floor_frac < 1.0:
+        raise ValueError(f"cog_floor_frac must be in [0, 1); got {cog_floor_frac!r}")
+    return hw, K
+
+
+def _checked_frame(frame) -> np.ndarray:
+    """``frame`` as a C-contiguous 2-D array of numbers, shape (H, W), DN (`ShapeError`,
+    `ValueError` otherwise)."""
+    f = np.asarray(frame)
+    if f.ndim != 2:
+        raise ShapeError(f"frame must be a 2-D image (H, W); got shape {f.shape}")
+    if f.dtype.kind not in "uif":
+        raise ValueError(f"frame must hold numbers; got dtype {f.dtype}")
+    return np.ascontiguousarray(f)
+
+
+def _separation_px(min_separation_px, hw: int) -> int:
+    """Non-maximum-suppression radius between candidates, px (default ``2 hw + 1``; ≥ 1)."""
+    sep = int(min_separation_px) if min_separation_px is not None else 2 * hw + 1
+    if sep < 1:
+        raise ValueError(f"min_separation_px must be ≥ 1; got {min_separation_px!r}")
+    return sep
+
+
+class _RowPeaks(NamedTuple):
+    """The primary peak of every row and its alternates, before the quality bits.
+
+    ``u`` (sub-pixel column, px), ``peak`` (DN), ``width`` (px), ``sat``, ``edge``, ``valid``,
+    ``multi`` (an alternate kept): shape (H,); ``alt_u`` (px), ``alt_pk`` (DN): shape (H, K − 1),
+    0 where absent.
+    """
+
+    u: np.ndarray
+    peak: np.ndarray
+    width: np.ndarray
+    sat: np.ndarray
+    edge: np.ndarray
+    valid: np.ndarray
+    multi: np.ndarray
+    alt_u: np.ndarray
+    alt_pk: np.ndarray
+
+
+def _strongest_peak(d, refine, threshold_dn: float) -> _RowPeaks:
+    """``max_peaks=1``: the strongest pixel of each row of the signal ``d`` (H, W), refined by
+    ``refine(rows, k)`` (`_refine`); valid where its peak reaches ``threshold_dn``."""
+    H = d.shape[0]
+    k = np.argmax(d, axis=1)
+    u, peak, width, sat, edge = refine(np.arange(H), k)
+    return _RowPeaks(u, peak, width, sat, edge, peak >= threshold_dn, np.zeros(H, dtype=bool), np.zeros((H, 0)),
+                     np.zeros((H, 0)))
+
+
+def _resolve_peaks(kc, acc, refine, continuity_ratio, continuity_rows, continuity_min_rows) -> _RowPeaks:
+    """``max_peaks = K > 1``: refine the candidates, choose each row's primary and order the rest
+    as its alternates (the multi-peak rule of `detect_stripe`).
+
+    Parameters
+    ----------
+    kc : ndarray of int, shape (H, K)
+        Candidate columns, strongest first (`_candidates`).
+    acc : ndarray of bool, shape (H, K)
+        Accepted candidates.
+    refine : callable
+        ``refine(rows (N,), k (N,))`` → `_refine`'s ``u, peak, width, sat, edge``, shapes (N,).
+    """
+    H, K = kc.shape
+    rows = np.arange(H)
+    rr = np.repeat(rows, K)
+    uc, pc, wc, sc, ec = (a.reshape(H, K) for a in refine(rr, kc.reshape(-1)))
+    valid = acc[:, 0]
+    choice = _primary_choice(uc, pc, acc, valid, continuity_ratio, continuity_rows, continuity_min_rows)
+    u, peak, width, sat, edge = (a[rows, choice] for a in (uc, pc, wc, sc, ec))
+    # alternates: the other candidates in order of strength
+    i = np.arange(K - 1)[None, :]
+    order = i + (i >= choice[:, None])
+    alt_acc = np.take_along_axis(acc, order, axis=1) & valid[:, None]
+    alt_u = np.where(alt_acc, np.take_along_axis(uc, order, axis=1), 0.0)
+    alt_pk = np.where(alt_acc, np.take_along_axis(pc, order, axis=1), 0.0)
+    return _RowPeaks(u, peak, width, sat, edge, valid, alt_acc.any(axis=1), alt_u, alt_pk)
+
+
+def _primary_choice(uc, pc, acc, valid, continuity_ratio, continuity_rows, continuity_min_rows) -> np.ndarray:
+    """Candidate index (int, shape (H,)) of each row's primary: on ambiguous rows with a
+    reference track the contender nearest to it, elsewhere 0 (the strongest).
+
+    ``uc`` (px), ``pc`` (DN), ``acc``: the refined candidates' centres, peaks and acceptance,
+    shape (H, K); ``valid``: shape (H,).
+    """
+    contender = acc & (pc >= continuity_ratio * pc[:, :1])
+    ambiguous = valid & contender[:, 1:].any(axis=1)
+    choice = np.zeros(uc.shape[0], dtype=np.int64)
+    if ambiguous.any():
+        ref, has_ref = _reference_track(uc[:, 0], valid & ~ambiguous, int(continuity_rows),
+                                        int(continuity_min_rows))
+        dist = np.where(contender, np.abs(uc - ref[:, None]), np.inf)
+        choice = np.where(ambiguous & has_ref, np.argmin(dist, axis=1), 0)
+    return choice
+
+
+def _profile(found: _RowPeaks, low_snr_dn: float, max_width_px: float) -> StripeProfile:
+    """The `StripeProfile` of ``found``, with its quality bits (flags on valid rows only):
+    ``LOW_SNR`` below ``low_snr_dn`` (DN), ``WIDE`` above ``max_width_px`` (px)."""
+    valid, sat, multi = found.valid, found.sat, found.multi
+    low = found.peak < low_snr_dn
+    sat &= valid
+    q = (valid * QUALITY_VALID | sat * QUALITY_SATURATED | (multi & valid) * QUALITY_MULTI_PEAK
+         | (low & valid) * QUALITY_LOW_SNR | ((found.width > max_width_px) & valid) * QUALITY_WIDE
+         | (found.edge & valid) * QUALITY_EDGE).astype(np.uint8)
+    return StripeProfile(np.where(valid, found.u, 0.0), valid, found.peak, found.width, sat, q, found.alt_u,
+                         found.alt_pk)
+
+
 def detect_stripe(frame, background=None, *, threshold_dn: float = 10.0, half_window_px: int = 5,
                   method: str = "gaussian", black_level_dn: float = 0.0, saturation_dn: float | None = None,
                   fir_order: int = 4, cog_floor_frac: float = 0.0, max_width_px: float | None = None,
@@ -420,70 +547,21 @@ def detect_stripe(frame, background=None, *, threshold_dn: float = 10.0, half_wi
     the reference, elsewhere the strongest. The other accepted candidates become the row's
     alternates, strongest first.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    if fir_order not in (4, 8):
-        raise ValueError(f"fir_order must be 4 or 8; got {fir_order!r}")
-    hw = int(half_window_px)
-    if hw < 1:
-        raise ValueError(f"half_window_px must be ≥ 1; got {half_window_px!r}")
-    K = int(max_peaks)
-    if K < 1:
-        raise ValueError(f"max_peaks must be ≥ 1; got {max_peaks!r}")
-    if not 0.0 <= cog_floor_frac < 1.0:
-        raise ValueError(f"cog_floor_frac must be in [0, 1); got {cog_floor_frac!r}")
-    f = np.asarray(frame)
-    if f.ndim != 2:
-        raise ShapeError(f"frame must be a 2-D image (H, W); got shape {f.shape}")
-    if f.dtype.kind not in "uif":
-        raise ValueError(f"frame must hold numbers; got dtype {f.dtype}")
-    f = np.ascontiguousarray(f)
-    H, W = f.shape
+    hw, K = _checked_options(method, fir_order, half_window_px, max_peaks, cog_floor_frac)
+    f = _checked_frame(frame)
     d, offset, owned = _signal(f, background, black_level_dn)
     d = np.ascontiguousarray(d)
-    rows = np.arange(H)
-    fir_n = fir_order // 2
-    kw = {"method": method, "hw": hw, "fir_n": fir_n, "floor_frac": float(cog_floor_frac),
-          "saturation_dn": saturation_dn}
-    dflat, fflat = d.reshape(-1), f.reshape(-1)
+    refine = partial(_refine, d.reshape(-1), f.reshape(-1), f.shape[1], offset=offset, method=method, hw=hw,
+                     fir_n=fir_order // 2, floor_frac=float(cog_floor_frac), saturation_dn=saturation_dn)
     if K == 1:
-        k = np.argmax(d, axis=1)
-        u, peak, width, sat, edge = _refine(dflat, fflat, W, rows, k, offset, **kw)
-        valid = peak >= threshold_dn
-        multi = np.zeros(H, dtype=bool)
-        alt_u = np.zeros((H, 0))
-        alt_pk = np.zeros((H, 0))
+        found = _strongest_peak(d, refine, threshold_dn)
     else:
-        sep = int(min_separation_px) if min_separation_px is not None else 2 * hw + 1
-        if sep < 1:
-            raise ValueError(f"min_separation_px must be ≥ 1; got {min_separation_px!r}")
-        kc, acc, _ = _candidates(d, owned, rows, K, sep, offset, threshold_dn, alt_min_ratio, dip_frac)
-        rr = np.repeat(rows, K)
-        uc, pc, wc, sc, ec = (a.reshape(H, K) for a in _refine(dflat, fflat, W, rr, kc.reshape(-1), offset, **kw))
-        valid = acc[:, 0]
-        contender = acc & (pc >= continuity_ratio * pc[:, :1])
-        ambiguous = valid & contender[:, 1:].any(axis=1)
-        choice = np.zeros(H, dtype=np.int64)
-        if ambiguous.any():
-            ref, has_ref = _reference_track(uc[:, 0], valid & ~ambiguous, int(continuity_rows),
-                                            int(continuity_min_rows))
-            dist = np.where(contender, np.abs(uc - ref[:, None]), np.inf)
-            choice = np.where(ambiguous & has_ref, np.argmin(dist, axis=1), 0)
-        u, peak, width, sat, edge = (a[rows, choice] for a in (uc, pc, wc, sc, ec))
-        # alternates: the other candidates in order of strength
-        i = np.arange(K - 1)[None, :]
-        order = i + (i >= choice[:, None])
-        alt_acc = np.take_along_axis(acc, order, axis=1) & valid[:, None]
-        alt_u = np.where(alt_acc, np.take_along_axis(uc, order, axis=1), 0.0)
-        alt_pk = np.where(alt_acc, np.take_along_axis(pc, order, axis=1), 0.0)
-        multi = alt_acc.any(axis=1)
+        sep = _separation_px(min_separation_px, hw)
+        kc, acc, _ = _candidates(d, owned, np.arange(d.shape[0]), K, sep, offset, threshold_dn, alt_min_ratio, dip_frac)
+        found = _resolve_peaks(kc, acc, refine, continuity_ratio, continuity_rows, continuity_min_rows)
     max_w = float(max_width_px) if max_width_px is not None else hw / 2.5
-    low = peak < (min_snr * float(noise_dn) if noise_dn is not None else LOW_SNR_THRESHOLD_FACTOR * threshold_dn)
-    sat &= valid
-    q = (valid * QUALITY_VALID | sat * QUALITY_SATURATED | (multi & valid) * QUALITY_MULTI_PEAK
-         | (low & valid) * QUALITY_LOW_SNR | ((width > max_w) & valid) * QUALITY_WIDE
-         | (edge & valid) * QUALITY_EDGE).astype(np.uint8)
-    return StripeProfile(np.where(valid, u, 0.0), valid, peak, width, sat, q, alt_u, alt_pk)
+    low_snr_dn = min_snr * float(noise_dn) if noise_dn is not None else LOW_SNR_THRESHOLD_FACTOR * threshold_dn
+    return _profile(found, low_snr_dn, max_w)
 
 
 def estimate_noise_dn(frame, background=None, *, row_step: int = 8) -> float:
