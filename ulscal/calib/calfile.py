@@ -396,6 +396,85 @@ class _V:
         return chk
 
 
+def _check_intrinsics(v: _V, d, path: str) -> None:
+    """The ``intrinsics`` section: its keys and types, the distortion terms consistent with the
+    model, then `_check_plausible_intrinsics` (violations go to ``v``)."""
+    num, int_, str_, vec = v.num, v.int_, v.str_, v.vec
+    before = len(v.errors)
+    v.obj(d, path, {
+        "model": str_(choices=_MODELS),
+        "image_width_px": int_(1), "image_height_px": int_(1),
+        "fx_px": num(0, lo_open=True), "fy_px": num(0, lo_open=True), "cx_px": num(), "cy_px": num(),
+        "dist_names": v.list_of(str_(choices=_DIST_NAMES)),
+        "dist": vec(None),
+        "sigma": lambda s, p: v.obj(s, p, {"fx_px": num(0), "fy_px": num(0), "cx_px": num(0), "cy_px": num(0),
+                                            "dist": vec(None, elem=num(0))}),
+        "rms_px": num(0), "holdout_rms_px": num(0, nullable=True),
+        "n_views": int_(1), "n_corners": int_(1), "coverage_fraction": num(0, 1),
+    })
+    if not isinstance(d, dict) or len(v.errors) > before:
+        return
+    nd = len(d["dist"])
+    if nd not in (5, 8):
+        v.err(f"{path}.dist", f"must hold 5 or 8 coefficients (k1, k2, p1, p2, k3[, k4, k5, k6]); got {nd}")
+    if d["dist_names"] != list(_DIST_NAMES[:nd]):
+        v.err(f"{path}.dist_names", f"must be {list(_DIST_NAMES[:nd])} (OpenCV order); got {d['dist_names']}")
+    if len(d["sigma"]["dist"]) != nd:
+        v.err(f"{path}.sigma.dist", f"must have {nd} entries like dist; got {len(d['sigma']['dist'])}")
+    if (d["model"] == "rational") != (nd == 8):
+        v.err(f"{path}.model", f"model {d['model']!r} does not match {nd} distortion coefficients")
+    _check_plausible_intrinsics(v, d, path)
+
+
+def _check_plausible_intrinsics(v: _V, d: dict, path: str) -> None:
+    """Physical plausibility (schema-valid numbers can still describe no camera, and make the
+    ray tracer search without end): a field of view between 1° and 170°, square-ish pixels,
+    the principal point near the image, finite distortion of sane size."""
+    w, h = d["image_width_px"], d["image_height_px"]
+    side = max(w, h)
+    if side > 100_000:
+        v.err(f"{path}.image_width_px", f"an image of {w}×{h} px is not a camera's")
+    for k in ("fx_px", "fy_px"):
+        f = d[k]
+        if not 0.04 * side <= f <= 60.0 * side:
+            v.err(f"{path}.{k}", f"{f:g} px is not a focal length for a {w}×{h} image (a field of view "
+                                 f"between 1° and 170° needs {0.04 * side:g}..{60 * side:g} px): the file is "
+                                 "damaged or was edited; recalibrate")
+    if d["fx_px"] > 0 and d["fy_px"] > 0 and not 0.5 <= d["fx_px"] / d["fy_px"] <= 2.0:
+        v.err(f"{path}.fy_px", f"fx/fy = {d['fx_px'] / d['fy_px']:.3g}: pixels that far from square are not "
+                               "a camera's (0.5..2)")
+    for k, n in (("cx_px", w), ("cy_px", h)):
+        if not -0.5 * n <= d[k] <= 1.5 * n:
+            v.err(f"{path}.{k}", f"{d[k]:g} px: the principal point lies far outside the {w}×{h} image")
+    if any(abs(c) > 1e4 for c in d["dist"]):
+        v.err(f"{path}.dist", f"a distortion coefficient of magnitude > 1e4 ({max(abs(c) for c in d['dist']):g}) "
+                              "describes no lens")
+
+
+def _check_port(v: _V, d, path: str) -> None:
+    """A flat port (``camera_port``, ``laser.window``): normal, distance, layers."""
+    v.obj(d, path, {"normal_head": v.vec(3, unit=True), "distance_m": v.num(0),
+                    "layers": v.list_of(lambda L, p: v.obj(L, p, {"thickness_m": v.num(0, lo_open=True),
+                                                                  "material": v.str_(nonempty=True)}))},
+          {"source": v.str_(nonempty=True)})
+
+
+def _check_provenance(v: _V, d, path: str) -> None:
+    """The ``provenance`` section (open: further keys are allowed)."""
+    num, str_ = v.num, v.str_
+    v.obj(d, path, {
+        "software": str_(choices=("ulscal",)), "software_version": str_(nonempty=True),
+        "created_utc": str_(pattern=r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?Z"),
+        "host": str_(), "command_line": lambda c, p: None if c is None else v.list_of(str_())(c, p),
+        "images_used": v.list_of(str_()),
+        "images_rejected": lambda r, p: (v.err(p, "must be an object file → reason") if not isinstance(r, dict)
+                                         else [str_()(x, f"{p}.{k}") for k, x in r.items()]),
+        "figures": lambda f, p: (v.err(p, "must be an object name → number") if not isinstance(f, dict)
+                                 else [num(nullable=True)(x, f"{p}.{k}") for k, x in f.items()]),
+    }, {"opencv_version": str_(), "python_version": str_(), "target": v.any_json(),
+        "outlier_rule": str_(nullable=True), "notes": v.list_of(str_())}, open_=True)
+
+
 def validate_calibration(doc, *, require_checksum: bool = True) -> None:
     """Check a calibration document against schema ``ulscal.calibration/1``.
 
@@ -415,82 +494,12 @@ def validate_calibration(doc, *, require_checksum: bool = True) -> None:
     v = _V()
     num, int_, str_, vec, pose = v.num, v.int_, v.str_, v.vec, v.pose
 
-    def intrinsics(d, path):
-        before = len(v.errors)
-        v.obj(d, path, {
-            "model": str_(choices=_MODELS),
-            "image_width_px": int_(1), "image_height_px": int_(1),
-            "fx_px": num(0, lo_open=True), "fy_px": num(0, lo_open=True), "cx_px": num(), "cy_px": num(),
-            "dist_names": v.list_of(str_(choices=_DIST_NAMES)),
-            "dist": vec(None),
-            "sigma": lambda s, p: v.obj(s, p, {"fx_px": num(0), "fy_px": num(0), "cx_px": num(0), "cy_px": num(0),
-                                                "dist": vec(None, elem=num(0))}),
-            "rms_px": num(0), "holdout_rms_px": num(0, nullable=True),
-            "n_views": int_(1), "n_corners": int_(1), "coverage_fraction": num(0, 1),
-        })
-        if not isinstance(d, dict) or len(v.errors) > before:
-            return
-        nd = len(d["dist"])
-        if nd not in (5, 8):
-            v.err(f"{path}.dist", f"must hold 5 or 8 coefficients (k1, k2, p1, p2, k3[, k4, k5, k6]); got {nd}")
-        if d["dist_names"] != list(_DIST_NAMES[:nd]):
-            v.err(f"{path}.dist_names", f"must be {list(_DIST_NAMES[:nd])} (OpenCV order); got {d['dist_names']}")
-        if len(d["sigma"]["dist"]) != nd:
-            v.err(f"{path}.sigma.dist", f"must have {nd} entries like dist; got {len(d['sigma']['dist'])}")
-        if (d["model"] == "rational") != (nd == 8):
-            v.err(f"{path}.model", f"model {d['model']!r} does not match {nd} distortion coefficients")
-        plausible_intrinsics(d, path)
-
-    def plausible_intrinsics(d, path):
-        """Physical plausibility (schema-valid numbers can still describe no camera, and make the
-        ray tracer search without end): a field of view between 1° and 170°, square-ish pixels,
-        the principal point near the image, finite distortion of sane size."""
-        w, h = d["image_width_px"], d["image_height_px"]
-        side = max(w, h)
-        if side > 100_000:
-            v.err(f"{path}.image_width_px", f"an image of {w}×{h} px is not a camera's")
-        for k in ("fx_px", "fy_px"):
-            f = d[k]
-            if not 0.04 * side <= f <= 60.0 * side:
-                v.err(f"{path}.{k}", f"{f:g} px is not a focal length for a {w}×{h} image (a field of view "
-                                     f"between 1° and 170° needs {0.04 * side:g}..{60 * side:g} px): the file is "
-                                     "damaged or was edited; recalibrate")
-        if d["fx_px"] > 0 and d["fy_px"] > 0 and not 0.5 <= d["fx_px"] / d["fy_px"] <= 2.0:
-            v.err(f"{path}.fy_px", f"fx/fy = {d['fx_px'] / d['fy_px']:.3g}: pixels that far from square are not "
-                                   "a camera's (0.5..2)")
-        for k, n in (("cx_px", w), ("cy_px", h)):
-            if not -0.5 * n <= d[k] <= 1.5 * n:
-                v.err(f"{path}.{k}", f"{d[k]:g} px: the principal point lies far outside the {w}×{h} image")
-        if any(abs(c) > 1e4 for c in d["dist"]):
-            v.err(f"{path}.dist", f"a distortion coefficient of magnitude > 1e4 ({max(abs(c) for c in d['dist']):g}) "
-                                  "describes no lens")
-
-    def port(d, path):
-        v.obj(d, path, {"normal_head": vec(3, unit=True), "distance_m": num(0),
-                        "layers": v.list_of(lambda L, p: v.obj(L, p, {"thickness_m": num(0, lo_open=True),
-                                                                      "material": str_(nonempty=True)}))},
-              {"source": str_(nonempty=True)})
-
     src = {"source": str_(nonempty=True)}
-
-    def provenance(d, path):
-        v.obj(d, path, {
-            "software": str_(choices=("ulscal",)), "software_version": str_(nonempty=True),
-            "created_utc": str_(pattern=r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?Z"),
-            "host": str_(), "command_line": lambda c, p: None if c is None else v.list_of(str_())(c, p),
-            "images_used": v.list_of(str_()),
-            "images_rejected": lambda r, p: (v.err(p, "must be an object file → reason") if not isinstance(r, dict)
-                                             else [str_()(x, f"{p}.{k}") for k, x in r.items()]),
-            "figures": lambda f, p: (v.err(p, "must be an object name → number") if not isinstance(f, dict)
-                                     else [num(nullable=True)(x, f"{p}.{k}") for k, x in f.items()]),
-        }, {"opencv_version": str_(), "python_version": str_(), "target": v.any_json(),
-            "outlier_rule": str_(nullable=True), "notes": v.list_of(str_())}, open_=True)
-
     required = {
         "schema": lambda x, p: None,
         "device": lambda d, p: v.obj(d, p, {"serial_number": str_(nonempty=True), "name": str_(nullable=True)}),
-        "intrinsics": intrinsics,
-        "provenance": provenance,
+        "intrinsics": lambda d, p: _check_intrinsics(v, d, p),
+        "provenance": lambda d, p: _check_provenance(v, d, p),
     }
     optional = {
         "laser_plane": lambda d, p: v.obj(d, p, {
@@ -498,8 +507,8 @@ def validate_calibration(doc, *, require_checksum: bool = True) -> None:
             "sigma_normal_rad": num(0), "sigma_offset_m": num(0)}, {"rms_m": num(0), "n_points": int_(0)}),
         "laser": lambda d, p: v.obj(d, p, {**src, "wavelength_nm": num(0, lo_open=True),
                                            "fan_angle_air_deg": num(0, 180, lo_open=True), "T_head_laser": pose(),
-                                           "window": port}),
-        "camera_port": port,
+                                           "window": lambda w, q: _check_port(v, w, q)}),
+        "camera_port": lambda d, p: _check_port(v, d, p),
         "optics": lambda d, p: v.obj(d, p, {**src, "pixel_pitch_um": vec(2, elem=num(0, lo_open=True)),
                                             "f_number": num(0, lo_open=True), "psf_sigma_px": num(0),
                                             "focus_distance_m": num(0, lo_open=True)}),

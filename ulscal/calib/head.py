@@ -91,7 +91,7 @@ from ulscal.calib.errors import CalibrationError
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
 from ulscal.errors import ShapeError
-from ulscal.geometry.transforms import R_from_rotvec, invert, make_transform, rotvec_from_R
+from ulscal.geometry.transforms import R_from_rotvec, _skew, invert, make_transform, rotvec_from_R
 from ulscal.jigs.targets import ChessboardTarget, target_from_dict
 from ulscal.scanner.device import DeviceProfileError, pose_from_dict
 from ulscal.scanner.kinematics import HeadKinematics
@@ -519,10 +519,6 @@ def _rot_about(a, c, theta) -> np.ndarray:
     return make_transform(R, c - np.einsum("...ij,j->...i", R, c))
 
 
-def _skew(a) -> np.ndarray:
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
 def zero_offset_deg_from(axis_body, R_design, R_step0) -> float:
     """θ0 (deg) = argmin_φ ‖R_a(φ) R_design − R_step0‖_F, in closed form.
 
@@ -663,6 +659,608 @@ def _view_effects(group_of, xi, G) -> list:
     return out
 
 
+# ============================================================================ the estimator's phases
+_DERIVED_NAMES = ("axis_body_x", "axis_body_y", "axis_body_z", "axis_point_body_x_m", "axis_point_body_y_m",
+                  "axis_point_body_z_m", "zero_offset_deg", "backlash_deg", "step_scale", "step0_rotvec_x_rad",
+                  "step0_rotvec_y_rad", "step0_rotvec_z_rad", "step0_t_x_m", "step0_t_y_m", "step0_t_z_m")
+
+
+@dataclass(frozen=True, eq=False)
+class _CornerRays:
+    """The corners of the used views that can be back-projected, stacked over the views.
+
+    Attributes
+    ----------
+    view_of : ndarray of int, shape (M,)
+        Index of each corner's view (into the used views).
+    P_board : ndarray, shape (M, 3)
+        The corner on the board, board frame (m).
+    q_px : ndarray, shape (M, 2)
+        The detected pixel.
+    o, d : ndarray, shape (M, 3)
+        Its ray outside the port (origin on the port's outer face, unit direction), camera frame.
+    x_n : ndarray, shape (M, 2)
+        Undistorted normalised coordinates of the pixel (port ignored; for the initialisation).
+    """
+
+    view_of: np.ndarray
+    P_board: np.ndarray
+    q_px: np.ndarray
+    o: np.ndarray
+    d: np.ndarray
+    x_n: np.ndarray
+
+
+def _head_angles_rad(ang_nom, dirs, k, beta) -> np.ndarray:
+    """Head angles (rad) relative to step 0, ``s Δ k − d β / 2``, from the nominal angles
+    ``ang_nom = s Δ`` (deg), the directions ``dirs``, the step scale ``k`` and the backlash ``β`` (deg)."""
+    return np.radians(ang_nom * k - 0.5 * dirs * beta)
+
+
+@dataclass(frozen=True, eq=False)
+class _HeadModel:
+    """The head model of the joint refinement, parameterised around its initial estimate.
+
+    The parameter vector ``x`` (module docstring, end): a left rotation increment of ``R0``
+    (``x[0:3]``), an increment of ``t0`` (``x[3:6]``), the axis moved in the plane ⟂ ``a0``
+    spanned by ``u1, u2`` (``x[6:8]``), the axis point moved in that plane (``x[8:10]``), then β
+    (``x[i_beta]``, unless fixed) and the relative change of k (``x[i_k]``, if estimated).
+    ``x = 0`` is the initial estimate.
+
+    Attributes
+    ----------
+    R0, t0 : ndarray, shapes (3, 3) and (3,)
+        Initial step-0 head pose, body frame.
+    a0, c0 : ndarray, shape (3,)
+        Initial unit axis and axis point (``a0 · c0 = 0``).
+    beta0, k0 : float
+        Initial backlash (deg) and step scale.
+    u1, u2 : ndarray, shape (3,)
+        Basis of the plane ⟂ ``a0``.
+    i_beta, i_k : int or None
+        Indices of β and k in ``x`` (None: not estimated).
+    n_par : int
+    ang_nom, dirs : ndarray, shape (V,)
+        Nominal head angle ``s Δ`` (deg) and approach direction of every used view.
+    T_head_cam, T_body_board : ndarray, shape (4, 4)
+    """
+
+    R0: np.ndarray
+    t0: np.ndarray
+    a0: np.ndarray
+    c0: np.ndarray
+    beta0: float
+    k0: float
+    u1: np.ndarray
+    u2: np.ndarray
+    i_beta: int | None
+    i_k: int | None
+    n_par: int
+    ang_nom: np.ndarray
+    dirs: np.ndarray
+    T_head_cam: np.ndarray
+    T_body_board: np.ndarray
+
+    def unpack(self, x):
+        """``(R_step0, t_step0, a, c, β, k)`` at the parameters ``x``."""
+        R0x = R_from_rotvec(x[0:3]) @ self.R0
+        t0x = self.t0 + x[3:6]
+        a = self.a0 + x[6] * self.u1 + x[7] * self.u2
+        a = a / np.linalg.norm(a)
+        c = self.c0 + x[8] * self.u1 + x[9] * self.u2
+        beta = self.beta0 + x[self.i_beta] if self.i_beta is not None else self.beta0
+        k = self.k0 * (1.0 + x[self.i_k]) if self.i_k is not None else self.k0
+        return R0x, t0x, a, c, beta, k
+
+    def model_points(self, x, rays: _CornerRays) -> np.ndarray:
+        """The board corners of ``rays`` mapped through the model to the camera frame, (M, 3)."""
+        R0x, t0x, a, c, beta, k = self.unpack(x)
+        T_rot = _rot_about(a, c, _head_angles_rad(self.ang_nom, self.dirs, k, beta))     # (V, 4, 4)
+        T_step0 = make_transform(R0x, t0x)
+        T_cb = invert(T_rot @ T_step0 @ self.T_head_cam) @ self.T_body_board
+        return np.einsum("mij,mj->mi", T_cb[rays.view_of, :3, :3], rays.P_board) + T_cb[rays.view_of, :3, 3]
+
+    def residuals(self, x, rays: _CornerRays, E, W) -> np.ndarray:
+        """Pixel-equivalent residuals (2M,): the offset of each model point from its ray over its
+        range, in the basis ``E`` (M, 2, 3) ⟂ the ray, whitened to px with ``W`` (M, 2, 2)."""
+        w = self.model_points(x, rays) - rays.o
+        g = np.einsum("mkj,mj->mk", E, w) / np.sum(w * rays.d, axis=-1)[:, None]
+        return np.einsum("mij,mj->mi", W, g).ravel()
+
+
+def _select_views(observations, n_corners: int, min_corners: int):
+    """Check every observation and keep the views with enough valid corners.
+
+    Parameters
+    ----------
+    observations : sequence of HeadObservation or tuple
+        As `calibrate_head` takes them.
+    n_corners : int
+        Corners of the fixture board.
+    min_corners : int
+        Fewest valid corners of a used view.
+
+    Returns
+    -------
+    used : list of HeadObservation
+        The used views, in the given order (checked, see `_as_observation`).
+    rejected : dict
+        View name → reason, for the others.
+
+    Raises
+    ------
+    HeadCalibrationError
+        A malformed observation, or fewer than 3 used views.
+    ShapeError
+        ``corners_px`` or ``visible`` of the wrong shape.
+    """
+    obs = [_as_observation(o, i, n_corners) for i, o in enumerate(observations)]
+    rejected: dict = {}
+    used = []
+    for o in obs:
+        if o.corners_px is None:
+            rejected[o.name] = "board not found"
+            continue
+        nv = int(o.visible.sum())
+        if nv < min_corners:
+            rejected[o.name] = f"only {nv} valid corners (< {min_corners})"
+            continue
+        used.append(o)
+    if len(used) < 3:
+        raise HeadCalibrationError(
+            f"only {len(used)} head position(s) with the board found (need ≥ 3 with ≥ {min_corners} corners); "
+            f"rejected: {rejected or 'none'}. Check the fixture, lighting and the scan plan (plan_head_scan)")
+    return used, rejected
+
+
+def _scan_positions(used, step_deg: float, min_range_deg: float, fix_beta: bool, estimate_step_scale: bool):
+    """Steps and directions of the used views, refused if they cannot determine the head model.
+
+    Parameters
+    ----------
+    used : list of HeadObservation
+    step_deg : float
+        Nominal step angle Δ, degrees.
+    min_range_deg : float
+        Smallest accepted span of the nominal head angles.
+    fix_beta : bool
+        The backlash is given (then one approach direction suffices).
+    estimate_step_scale : bool
+        The step scale k is estimated (then ≥ 3 distinct steps are needed).
+
+    Returns
+    -------
+    steps, dirs : ndarray of int64, shape (V,)
+    ang_nom : ndarray, shape (V,)
+        Nominal head angles ``s Δ`` relative to step 0, degrees.
+
+    Raises
+    ------
+    HeadCalibrationError
+        Too small a span, a single step, one direction with β free, or < 3 steps with k free.
+    """
+    steps = np.array([o.step for o in used], dtype=np.int64)
+    dirs = np.array([o.direction for o in used], dtype=np.int64)
+    ang_nom = steps * step_deg
+    span = float(ang_nom.max() - ang_nom.min())
+    if span < min_range_deg:
+        raise HeadCalibrationError(
+            f"the scan spans only {span:.3f}° of head angle (steps {int(steps.min())}..{int(steps.max())}); "
+            f"need ≥ {min_range_deg}° to determine the axis. Scan a wider range (e.g. ±25°)")
+    if np.unique(steps).size < 2:
+        raise HeadCalibrationError(f"all views at one step ({int(steps[0])}); the axis is not observable")
+    if not fix_beta and np.unique(dirs).size < 2:
+        raise HeadCalibrationError(
+            f"all {len(used)} positions were approached in direction {int(dirs[0]):+d}: the backlash is not "
+            f"observable. Scan both directions (plan_head_scan), or pass backlash_deg=<known value> to fix it")
+    if estimate_step_scale and np.unique(steps).size < 3:
+        raise HeadCalibrationError("estimate_step_scale needs ≥ 3 distinct steps; "
+                                   f"got {np.unique(steps).size}")
+    return steps, dirs, ang_nom
+
+
+def _corner_rays(used, P_board, rcam: RefractiveCamera, min_corners: int) -> _CornerRays:
+    """Method step 1: every valid corner of the used views as a ray outside the port.
+
+    Parameters
+    ----------
+    used : list of HeadObservation
+    P_board : ndarray, shape (N, 3)
+        The board's corners, board frame.
+    rcam : RefractiveCamera
+        Camera and port (air outside).
+    min_corners : int
+        Fewest back-projected corners of a view.
+
+    Returns
+    -------
+    _CornerRays
+        Corners that neither the lens model nor the port can back-project are left out.
+
+    Raises
+    ------
+    HeadCalibrationError
+        A view with fewer than ``min_corners`` back-projected corners.
+    """
+    view_of, Pk, Q = [], [], []
+    for i, o in enumerate(used):
+        idx = np.flatnonzero(o.visible)
+        view_of.append(np.full(idx.size, i))
+        Pk.append(P_board[idx])
+        Q.append(o.corners_px[idx])
+    view_of = np.concatenate(view_of)
+    Pk = np.concatenate(Pk)
+    Q = np.concatenate(Q)
+    o_r, d_r, ok_r = rcam.pixel_to_water_ray(Q)
+    x_n, ok_n = rcam.camera.pixel_to_normalized(Q)
+    ok = ok_r & ok_n
+    if not ok.all():
+        # corners that the lens/port model cannot back-project: drop them, per view
+        view_of, Pk, Q, o_r, d_r, x_n = (a[ok] for a in (view_of, Pk, Q, o_r, d_r, x_n))
+    counts = np.bincount(view_of, minlength=len(used))
+    if np.any(counts < min_corners):
+        bad = [used[i].name for i in np.flatnonzero(counts < min_corners)]
+        raise HeadCalibrationError(f"views {bad}: fewer than {min_corners} corners can be back-projected "
+                                   f"(outside the lens model's domain); check the intrinsics")
+    return _CornerRays(view_of, Pk, Q, o_r, d_r, x_n)
+
+
+def _initial_head_poses(used, rays: _CornerRays, kin_nom: HeadKinematics, T_head_cam, T_body_board, steps, dirs,
+                        max_init_deviation_deg: float) -> np.ndarray:
+    """Method step 2, per view: the head pose from the board pose that PnP gives (port ignored).
+
+    ``T_body_head_i = T_body_board · T_cam_board_i⁻¹ · T_head_cam⁻¹``, with ``T_cam_board_i`` from
+    `_pnp` started at the nominal device's prediction.
+
+    Parameters
+    ----------
+    used : list of HeadObservation
+    rays : _CornerRays
+    kin_nom : HeadKinematics
+        The nominal head (PnP start, plausibility check).
+    T_head_cam, T_body_board : ndarray, shape (4, 4)
+    steps, dirs : ndarray, shape (V,)
+    max_init_deviation_deg : float
+        Largest accepted rotation between a view's head pose and the nominal one.
+
+    Returns
+    -------
+    T_body_head : ndarray, shape (V, 4, 4)
+
+    Raises
+    ------
+    HeadCalibrationError
+        PnP fails on a view, or a view's head orientation is too far from the nominal one.
+    """
+    T_guess = predict_T_cam_board(kin_nom, T_head_cam, T_body_board, steps, dirs)
+    T_bh = np.empty((len(used), 4, 4))
+    inv_hc = invert(T_head_cam)
+    for i in range(len(used)):
+        m = rays.view_of == i
+        T_cb = _pnp(rays.P_board[m], rays.x_n[m], T_guess[i])
+        if T_cb is None:
+            raise HeadCalibrationError(f"{used[i].name}: no board pose from the corners (PnP failed); "
+                                       f"check the corner order and the target size")
+        T_bh[i] = T_body_board @ invert(T_cb) @ inv_hc
+    T_bh_nom = kin_nom.T_body_head_at_step(steps, dirs)
+    dev_deg = np.degrees(np.linalg.norm(rotvec_from_R(T_bh[:, :3, :3] @ np.swapaxes(T_bh_nom[:, :3, :3], 1, 2)),
+                                        axis=-1))
+    far = np.flatnonzero(dev_deg > max_init_deviation_deg)
+    if far.size:
+        names = ", ".join(f"{used[i].name} ({dev_deg[i]:.1f}°)" for i in far)
+        raise HeadCalibrationError(
+            f"views {names}: the head orientation from the board differs from the nominal device by more than "
+            f"{max_init_deviation_deg}°: wrong corner order, a wrong step / direction label, or the wrong "
+            f"fixture / device? Fix or drop them")
+    return T_bh
+
+
+def _initial_model(T_bh, ang_nom, dirs, backlash_deg: float | None, estimate_step_scale: bool, T_head_cam,
+                   T_body_board) -> _HeadModel:
+    """Method step 2, over the views: the head model from the per-view head poses, in closed form.
+
+    The axis is the principal direction of the rotation vectors of ``R_i R_ref⁻¹`` (sign: the
+    angle grows with the step), k and β a linear fit of those angles against ``s_i Δ`` and
+    ``d_i``, ``R_step0`` the chordal mean of ``R_a(−θ_i) R_i`` and ``t_step0`` with the axis
+    point ``c`` (``a·c = 0``) linear least squares on ``t_i = R_a(θ_i) t_0 + (I − R_a(θ_i)) c``.
+
+    Parameters
+    ----------
+    T_bh : ndarray, shape (V, 4, 4)
+        Head poses of the views (`_initial_head_poses`).
+    ang_nom, dirs : ndarray, shape (V,)
+        Nominal head angles ``s Δ`` (deg) and approach directions.
+    backlash_deg : float or None
+        Fixed β, or None to estimate it.
+    estimate_step_scale : bool
+        Estimate k (else k = 1).
+    T_head_cam, T_body_board : ndarray, shape (4, 4)
+
+    Returns
+    -------
+    _HeadModel
+        The model at ``x = 0``: this estimate.
+    """
+    fix_beta = backlash_deg is not None
+    V = T_bh.shape[0]
+    Rs = T_bh[:, :3, :3]
+    ref = int(np.argmin(np.abs(ang_nom - np.median(ang_nom))))
+    om = rotvec_from_R(Rs @ Rs[ref].T)                                   # (V, 3)
+    _, _, Vt = np.linalg.svd(om)
+    a0 = Vt[0] / np.linalg.norm(Vt[0])
+    if float(np.dot(om @ a0, ang_nom - ang_nom[ref])) < 0:
+        a0 = -a0
+    phi = np.degrees(om @ a0)                                            # ≈ θ_i − θ_ref, deg
+    cols = [np.ones(V)]
+    rhs = phi.copy()
+    if estimate_step_scale:
+        cols.append(ang_nom)
+    else:
+        rhs = rhs - ang_nom
+    if not fix_beta:
+        cols.append(-0.5 * dirs)
+    sol = np.linalg.lstsq(np.column_stack(cols), rhs, rcond=None)[0]
+    k0 = float(sol[1]) if estimate_step_scale else 1.0
+    if not np.isfinite(k0) or not 0.5 < k0 < 2.0:
+        k0 = 1.0
+    beta0 = float(backlash_deg) if fix_beta else float(sol[-1])
+    th0 = _head_angles_rad(ang_nom, dirs, k0, beta0)
+    Ra = R_from_rotvec(th0[:, None] * a0)
+    R0 = _project_SO3(np.sum(np.swapaxes(Ra, 1, 2) @ Rs, axis=0))
+    # t_i = Ra_i t0 + (I − Ra_i) c,  a·c = 0
+    A = np.zeros((3 * V + 1, 6))
+    b = np.zeros(3 * V + 1)
+    A[:3 * V, :3] = Ra.reshape(-1, 3)
+    A[:3 * V, 3:] = (np.eye(3)[None] - Ra).reshape(-1, 3)
+    b[:3 * V] = T_bh[:, :3, 3].reshape(-1)
+    A[-1, 3:] = a0
+    z = np.linalg.lstsq(A, b, rcond=None)[0]
+    u1, u2 = _perp_basis(a0)
+    n_base = 10
+    i_beta = n_base if not fix_beta else None
+    i_k = (n_base + (0 if fix_beta else 1)) if estimate_step_scale else None
+    n_par = n_base + (0 if fix_beta else 1) + (1 if estimate_step_scale else 0)
+    return _HeadModel(R0, z[:3], a0, z[3:], beta0, k0, u1, u2, i_beta, i_k, n_par, ang_nom, dirs, T_head_cam,
+                      T_body_board)
+
+
+def _whitening(rays: _CornerRays, rcam: RefractiveCamera, T_cam_board) -> tuple[np.ndarray, np.ndarray]:
+    """Method step 3, the whitening: from a ray's angle to pixels, by back-projection only.
+
+    For each corner, a basis ``E`` ⟂ its ray and the inverse ``W`` of the 2×2 Jacobian of the
+    angle (in that basis) of the neighbouring pixels' rays at the corner's range (central
+    differences, ±0.25 px), so that ``W · angle`` is in px along u and v.
+
+    Parameters
+    ----------
+    rays : _CornerRays
+    rcam : RefractiveCamera
+    T_cam_board : ndarray, shape (V, 4, 4)
+        Board pose of every view (gives each corner's range).
+
+    Returns
+    -------
+    E : ndarray, shape (M, 2, 3)
+    W : ndarray, shape (M, 2, 2)
+
+    Raises
+    ------
+    HeadCalibrationError
+        A neighbouring pixel of a corner outside the lens model's domain.
+    """
+    Q, o_r, d_r = rays.q_px, rays.o, rays.d
+    e1, e2 = _perp_basis(d_r)
+    E = np.stack([e1, e2], axis=-2)                                      # (M, 2, 3)
+    p0 = np.einsum("mij,mj->mi", T_cam_board[rays.view_of, :3, :3], rays.P_board) + T_cam_board[rays.view_of, :3, 3]
+    L = np.maximum(np.sum((p0 - o_r) * d_r, axis=-1), 1e-3)             # range of each corner, m
+    Pray = o_r + L[:, None] * d_r                                        # a point on each ray
+    h = 0.25
+    G = np.empty((Q.shape[0], 2, 2))
+    for j, dq in enumerate(([h, 0.0], [0.0, h])):
+        ok_p = np.ones(Q.shape[0], bool)
+        X = []
+        for sgn in (1.0, -1.0):
+            o2, d2, okk = rcam.pixel_to_water_ray(Q + sgn * np.asarray(dq))
+            ok_p &= okk
+            s = np.sum((Pray - o2) * d_r, axis=-1) / np.where(okk, np.sum(d2 * d_r, axis=-1), 1.0)
+            X.append(o2 + s[:, None] * d2)                               # ray q' at the depth of Pray
+        if not ok_p.all():
+            raise HeadCalibrationError("some corners lie at the edge of the lens model's domain; "
+                                       "cannot whiten their residuals (check the intrinsics)")
+        G[:, :, j] = np.einsum("mkj,mj->mk", E, (X[0] - X[1]) / (2 * h)) / L[:, None]
+    return E, np.linalg.inv(G)                                           # W: angle → px
+
+
+def _refine(model: _HeadModel, rays: _CornerRays, E, W, max_nfev: int):
+    """Method step 3: the joint least-squares refinement of ``model`` over all corners.
+
+    Parameters
+    ----------
+    model : _HeadModel
+        Its ``x = 0`` is the start.
+    rays : _CornerRays
+    E, W : ndarray
+        From `_whitening`.
+    max_nfev : int
+
+    Returns
+    -------
+    scipy.optimize.OptimizeResult
+        ``x``, ``fun`` (the residuals, px), ``jac``, ``nfev``.
+
+    Raises
+    ------
+    HeadCalibrationError
+        The refinement did not converge.
+    """
+    res = least_squares(model.residuals, np.zeros(model.n_par), jac="3-point", method="trf", x_scale="jac",
+                        max_nfev=max_nfev, xtol=1e-12, ftol=1e-12, gtol=1e-12, args=(rays, E, W))
+    if res.status <= 0 or not np.all(np.isfinite(res.x)):
+        raise HeadCalibrationError(f"the joint refinement did not converge ({res.message}); "
+                                   f"check the observations (corner order, steps, directions)")
+    return res
+
+
+def _covariance(J, r, error_model: str, rays: _CornerRays, steps, n_views: int):
+    """Method step 4: the covariance of the refined parameters, ``A Jᵀ Σ J A`` with ``A = (JᵀJ)⁻¹``.
+
+    Parameters
+    ----------
+    J : ndarray, shape (m, n)
+        Jacobian of the residuals at the solution.
+    r : ndarray, shape (m,)
+        The residuals (u, v of every corner of ``rays``, corner-major).
+    error_model : {"view", "independent"}
+        See `calibrate_head`.
+    rays : _CornerRays
+        Their corners (views and board positions, for the random effects).
+    steps : ndarray, shape (V,)
+        Step of every view (the views at one step share effects too).
+    n_views : int
+
+    Returns
+    -------
+    cov_x : ndarray, shape (n, n)
+    dof : int
+        ``m − n``.
+    s2 : float
+        Variance of the independent corner error (px²).
+    s2_view, s2_lin, s2_quad : float
+        Variances of the shared shift, linear and quadratic error fields (px²; 0 with
+        ``error_model="independent"``).
+
+    Raises
+    ------
+    HeadCalibrationError
+        Not more residuals than parameters, or ill-conditioned normal equations.
+    """
+    m, n_par = r.size, J.shape[1]
+    dof = m - n_par
+    if dof <= 0:
+        raise HeadCalibrationError(f"{m} residuals for {n_par} parameters: not enough corners")
+    JtJ = J.T @ J
+    scale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
+    Jn = JtJ / np.outer(scale, scale)
+    cond = np.linalg.cond(Jn)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise HeadCalibrationError(f"the scan does not determine every head parameter (condition number "
+                                   f"{cond:.3g} of the normal equations); scan a wider range in both directions")
+    Ainv = np.linalg.inv(Jn) / np.outer(scale, scale)                    # (JᵀJ)⁻¹
+    s2 = float(r @ r) / dof
+    if error_model != "view":
+        return s2 * Ainv, dof, s2, 0.0, 0.0, 0.0
+    P2 = rays.P_board[:, :2]
+    lo, hi = P2.min(axis=0), P2.max(axis=0)
+    xi = 2.0 * (P2 - lo) / np.where(hi > lo, hi - lo, 1.0) - 1.0
+    step_group = np.unique(steps, return_inverse=True)[1].ravel()
+    Zs = (_view_effects(rays.view_of, xi, n_views)
+          + _view_effects(step_group[rays.view_of], xi, int(step_group.max()) + 1))
+    comps = _variance_components(J, r, Ainv, Zs)
+    s2 = float(comps[0])
+    s2_effects = comps[1:]
+    JZ = [np.asarray((Z.T @ J).T) for Z in Zs]
+    Sigma_J = s2 * JtJ
+    for v2, JZt in zip(s2_effects, JZ):
+        Sigma_J = Sigma_J + v2 * (JZt @ JZt.T)
+    s2_view, s2_lin, s2_quad = (float(s2_effects[j] + s2_effects[j + 3]) for j in range(3))
+    return Ainv @ Sigma_J @ Ainv, dof, s2, s2_view, s2_lin, s2_quad
+
+
+def _derived(model: _HeadModel, x, cov_x, R_design):
+    """Method step 4, derived: the reported quantities (`_DERIVED_NAMES`) and their covariance.
+
+    The axis, its point closest to the origin, θ0 (`zero_offset_deg_from` against ``R_design``),
+    β, k, a left rotation vector of ``R_step0`` relative to the solution and ``t_step0``, with
+    ``cov_x`` propagated through their central-difference Jacobian.
+
+    Parameters
+    ----------
+    model : _HeadModel
+    x : ndarray, shape (n,)
+        The solution.
+    cov_x : ndarray, shape (n, n)
+    R_design : ndarray, shape (3, 3)
+        The design head orientation.
+
+    Returns
+    -------
+    f0 : ndarray, shape (15,)
+        The quantities at ``x``.
+    cov_d : ndarray, shape (15, 15)
+    sd : ndarray, shape (15,)
+        Their standard deviations.
+    """
+    R0_hat = model.unpack(x)[0]
+
+    def derived(xx):
+        R0x, t0x, a, c, beta, k = model.unpack(xx)
+        c_close = c - np.dot(a, c) * a
+        th0 = zero_offset_deg_from(a, R_design, R0x)
+        drot = rotvec_from_R(R0x @ R0_hat.T)
+        return np.concatenate([a, c_close, [th0, beta, k], drot, t0x])
+
+    f0 = derived(x)
+    Jd = np.empty((f0.size, model.n_par))
+    for j in range(model.n_par):
+        hj = 1e-7 * max(1.0, abs(x[j]))
+        xp, xm = x.copy(), x.copy()
+        xp[j] += hj
+        xm[j] -= hj
+        Jd[:, j] = (derived(xp) - derived(xm)) / (2 * hj)
+    cov_d = Jd @ cov_x @ Jd.T
+    return f0, cov_d, np.sqrt(np.maximum(np.diag(cov_d), 0.0))
+
+
+def _view_figures(model: _HeadModel, x, rays: _CornerRays, r, used, max_view_rms_px: float):
+    """The residual figures of every used view, refused where a view does not fit.
+
+    Parameters
+    ----------
+    model : _HeadModel
+    x : ndarray
+        The solution.
+    rays : _CornerRays
+    r : ndarray, shape (2M,)
+        The pixel-equivalent residuals at ``x``.
+    used : list of HeadObservation
+    max_view_rms_px : float
+        See `calibrate_head`.
+
+    Returns
+    -------
+    per_view : list of dict
+        name, step, direction, n_corners, rms_px, max_px, rms_m.
+    dist : ndarray, shape (M,)
+        Perpendicular distance of every model corner from its ray, m.
+
+    Raises
+    ------
+    HeadCalibrationError
+        A view's RMS above ``max(max_view_rms_px, 5 × the median view RMS)``, naming it.
+    """
+    rr = r.reshape(-1, 2)
+    w = model.model_points(x, rays) - rays.o
+    perp = w - np.sum(w * rays.d, axis=-1)[:, None] * rays.d
+    dist = np.linalg.norm(perp, axis=-1)
+    per_view = []
+    for i, o in enumerate(used):
+        mm = rays.view_of == i
+        e = np.sum(rr[mm] ** 2, axis=1)
+        per_view.append({"name": o.name, "step": int(o.step), "direction": int(o.direction),
+                         "n_corners": int(mm.sum()), "rms_px": float(np.sqrt(np.mean(e) / 2.0)),
+                         "max_px": float(np.sqrt(np.max(e))), "rms_m": float(np.sqrt(np.mean(dist[mm] ** 2)))})
+    view_rms = np.array([v["rms_px"] for v in per_view])
+    limit = max(float(max_view_rms_px), 5.0 * float(np.median(view_rms)))
+    bad = [f"{v['name']} ({v['rms_px']:.3g} px)" for v in per_view if v["rms_px"] > limit]
+    if bad:
+        raise HeadCalibrationError(
+            f"views {', '.join(bad)} do not fit the head model (RMS above {limit:.3g} px; median view "
+            f"{np.median(view_rms):.3g} px): wrong corner order, or a wrong step / direction label? "
+            f"Fix or drop them")
+    return per_view, dist
+
+
+# ============================================================================ the estimator
 # ============================================================================ the estimator
 def calibrate_head(device_nominal, fixture: HeadFixture, observations: Sequence, *, T_head_cam=None,
                    camera: CameraModel | None = None, port=None, backlash_deg: float | None = None,
@@ -737,291 +1335,45 @@ def calibrate_head(device_nominal, fixture: HeadFixture, observations: Sequence,
     T_hc = np.asarray(device_nominal.T_head_cam if T_head_cam is None else T_head_cam, dtype=float)
     if T_hc.shape != (4, 4):
         raise ShapeError(f"T_head_cam must be 4×4; got {T_hc.shape}")
-    if camera is None:
-        camera = device_nominal.camera
-    if port is None:
-        port = device_nominal.camera_port_model(1.0)
-    rcam = RefractiveCamera(camera, port)
+    rcam = RefractiveCamera(device_nominal.camera if camera is None else camera,
+                            device_nominal.camera_port_model(1.0) if port is None else port)
     T_bb = np.asarray(fixture.T_body_board, dtype=float)
     P_board = fixture.target.corners_board()
-    N = P_board.shape[0]
-
-    # ---------------------------------------------------------------- views and rays
-    obs = [_as_observation(o, i, N) for i, o in enumerate(observations)]
-    rejected: dict = {}
-    used = []
-    for o in obs:
-        if o.corners_px is None:
-            rejected[o.name] = "board not found"
-            continue
-        nv = int(o.visible.sum())
-        if nv < min_corners:
-            rejected[o.name] = f"only {nv} valid corners (< {min_corners})"
-            continue
-        used.append(o)
-    if len(used) < 3:
-        raise HeadCalibrationError(
-            f"only {len(used)} head position(s) with the board found (need ≥ 3 with ≥ {min_corners} corners); "
-            f"rejected: {rejected or 'none'}. Check the fixture, lighting and the scan plan (plan_head_scan)")
-    steps = np.array([o.step for o in used], dtype=np.int64)
-    dirs = np.array([o.direction for o in used], dtype=np.int64)
-    ang_nom = steps * step_deg
-    span = float(ang_nom.max() - ang_nom.min())
-    if span < min_range_deg:
-        raise HeadCalibrationError(
-            f"the scan spans only {span:.3f}° of head angle (steps {int(steps.min())}..{int(steps.max())}); "
-            f"need ≥ {min_range_deg}° to determine the axis. Scan a wider range (e.g. ±25°)")
-    if np.unique(steps).size < 2:
-        raise HeadCalibrationError(f"all views at one step ({int(steps[0])}); the axis is not observable")
     fix_beta = backlash_deg is not None
-    if not fix_beta and np.unique(dirs).size < 2:
-        raise HeadCalibrationError(
-            f"all {len(used)} positions were approached in direction {int(dirs[0]):+d}: the backlash is not "
-            f"observable. Scan both directions (plan_head_scan), or pass backlash_deg=<known value> to fix it")
-    if estimate_step_scale and np.unique(steps).size < 3:
-        raise HeadCalibrationError("estimate_step_scale needs ≥ 3 distinct steps; "
-                                   f"got {np.unique(steps).size}")
 
-    V = len(used)
-    view_of, Pk, Q = [], [], []
-    for i, o in enumerate(used):
-        idx = np.flatnonzero(o.visible)
-        view_of.append(np.full(idx.size, i))
-        Pk.append(P_board[idx])
-        Q.append(o.corners_px[idx])
-    view_of = np.concatenate(view_of)
-    Pk = np.concatenate(Pk)
-    Q = np.concatenate(Q)
-    o_r, d_r, ok_r = rcam.pixel_to_water_ray(Q)
-    x_n, ok_n = camera.pixel_to_normalized(Q)
-    ok = ok_r & ok_n
-    if not ok.all():
-        # corners that the lens/port model cannot back-project: drop them, per view
-        view_of, Pk, Q, o_r, d_r, x_n = (a[ok] for a in (view_of, Pk, Q, o_r, d_r, x_n))
-    counts = np.bincount(view_of, minlength=V)
-    if np.any(counts < min_corners):
-        bad = [used[i].name for i in np.flatnonzero(counts < min_corners)]
-        raise HeadCalibrationError(f"views {bad}: fewer than {min_corners} corners can be back-projected "
-                                   f"(outside the lens model's domain); check the intrinsics")
-
-    # ---------------------------------------------------------------- initialisation
-    kin_nom = HeadKinematics.from_head_spec(head)
-    T_guess = predict_T_cam_board(kin_nom, T_hc, T_bb, steps, dirs)
-    T_bh = np.empty((V, 4, 4))
-    inv_hc = invert(T_hc)
-    for i in range(V):
-        m = view_of == i
-        T_cb = _pnp(Pk[m], x_n[m], T_guess[i])
-        if T_cb is None:
-            raise HeadCalibrationError(f"{used[i].name}: no board pose from the corners (PnP failed); "
-                                       f"check the corner order and the target size")
-        T_bh[i] = T_bb @ invert(T_cb) @ inv_hc
-    T_bh_nom = kin_nom.T_body_head_at_step(steps, dirs)
-    dev_deg = np.degrees(np.linalg.norm(rotvec_from_R(T_bh[:, :3, :3] @ np.swapaxes(T_bh_nom[:, :3, :3], 1, 2)),
-                                        axis=-1))
-    far = np.flatnonzero(dev_deg > max_init_deviation_deg)
-    if far.size:
-        names = ", ".join(f"{used[i].name} ({dev_deg[i]:.1f}°)" for i in far)
-        raise HeadCalibrationError(
-            f"views {names}: the head orientation from the board differs from the nominal device by more than "
-            f"{max_init_deviation_deg}°: wrong corner order, a wrong step / direction label, or the wrong "
-            f"fixture / device? Fix or drop them")
-    Rs = T_bh[:, :3, :3]
-    ref = int(np.argmin(np.abs(ang_nom - np.median(ang_nom))))
-    om = rotvec_from_R(Rs @ Rs[ref].T)                                   # (V, 3)
-    _, _, Vt = np.linalg.svd(om)
-    a0 = Vt[0] / np.linalg.norm(Vt[0])
-    if float(np.dot(om @ a0, ang_nom - ang_nom[ref])) < 0:
-        a0 = -a0
-    phi = np.degrees(om @ a0)                                            # ≈ θ_i − θ_ref, deg
-    cols = [np.ones(V)]
-    rhs = phi.copy()
-    if estimate_step_scale:
-        cols.append(ang_nom)
-    else:
-        rhs = rhs - ang_nom
-    if not fix_beta:
-        cols.append(-0.5 * dirs)
-    sol = np.linalg.lstsq(np.column_stack(cols), rhs, rcond=None)[0]
-    k0 = float(sol[1]) if estimate_step_scale else 1.0
-    if not np.isfinite(k0) or not 0.5 < k0 < 2.0:
-        k0 = 1.0
-    beta0 = float(backlash_deg) if fix_beta else float(sol[-1])
-
-    def angles_rad(k, beta):
-        return np.radians(ang_nom * k - 0.5 * dirs * beta)
-
-    th0 = angles_rad(k0, beta0)
-    Ra = R_from_rotvec(th0[:, None] * a0)
-    R0 = _project_SO3(np.sum(np.swapaxes(Ra, 1, 2) @ Rs, axis=0))
-    # t_i = Ra_i t0 + (I − Ra_i) c,  a·c = 0
-    A = np.zeros((3 * V + 1, 6))
-    b = np.zeros(3 * V + 1)
-    A[:3 * V, :3] = Ra.reshape(-1, 3)
-    A[:3 * V, 3:] = (np.eye(3)[None] - Ra).reshape(-1, 3)
-    b[:3 * V] = T_bh[:, :3, 3].reshape(-1)
-    A[-1, 3:] = a0
-    z = np.linalg.lstsq(A, b, rcond=None)[0]
-    t0_init, c_init = z[:3], z[3:]
-
-    # ---------------------------------------------------------------- whitening (back-projection only)
-    e1, e2 = _perp_basis(d_r)
-    E = np.stack([e1, e2], axis=-2)                                      # (M, 2, 3)
-    T_cb0 = invert(T_bh @ T_hc) @ T_bb
-    p0 = np.einsum("mij,mj->mi", T_cb0[view_of, :3, :3], Pk) + T_cb0[view_of, :3, 3]
-    L = np.maximum(np.sum((p0 - o_r) * d_r, axis=-1), 1e-3)             # range of each corner, m
-    Pray = o_r + L[:, None] * d_r                                        # a point on each ray
-    h = 0.25
-    G = np.empty((Q.shape[0], 2, 2))
-    for j, dq in enumerate(([h, 0.0], [0.0, h])):
-        ok_p = np.ones(Q.shape[0], bool)
-        X = []
-        for sgn in (1.0, -1.0):
-            o2, d2, okk = rcam.pixel_to_water_ray(Q + sgn * np.asarray(dq))
-            ok_p &= okk
-            s = np.sum((Pray - o2) * d_r, axis=-1) / np.where(okk, np.sum(d2 * d_r, axis=-1), 1.0)
-            X.append(o2 + s[:, None] * d2)                               # ray q' at the depth of Pray
-        if not ok_p.all():
-            raise HeadCalibrationError("some corners lie at the edge of the lens model's domain; "
-                                       "cannot whiten their residuals (check the intrinsics)")
-        G[:, :, j] = np.einsum("mkj,mj->mk", E, (X[0] - X[1]) / (2 * h)) / L[:, None]
-    W = np.linalg.inv(G)                                                 # angle → px
-
-    # ---------------------------------------------------------------- joint refinement
-    u1, u2 = _perp_basis(a0)
-    n_base = 10
-    i_beta = n_base if not fix_beta else None
-    i_k = (n_base + (0 if fix_beta else 1)) if estimate_step_scale else None
-    n_par = n_base + (0 if fix_beta else 1) + (1 if estimate_step_scale else 0)
-
-    def unpack(x):
-        R0x = R_from_rotvec(x[0:3]) @ R0
-        t0x = t0_init + x[3:6]
-        a = a0 + x[6] * u1 + x[7] * u2
-        a = a / np.linalg.norm(a)
-        c = c_init + x[8] * u1 + x[9] * u2
-        beta = beta0 + x[i_beta] if i_beta is not None else beta0
-        k = k0 * (1.0 + x[i_k]) if i_k is not None else k0
-        return R0x, t0x, a, c, beta, k
-
-    def model_points(x):
-        R0x, t0x, a, c, beta, k = unpack(x)
-        T_rot = _rot_about(a, c, angles_rad(k, beta))                    # (V, 4, 4)
-        T_step0 = make_transform(R0x, t0x)
-        T_cb = invert(T_rot @ T_step0 @ T_hc) @ T_bb
-        return np.einsum("mij,mj->mi", T_cb[view_of, :3, :3], Pk) + T_cb[view_of, :3, 3]
-
-    def residuals(x):
-        w = model_points(x) - o_r
-        g = np.einsum("mkj,mj->mk", E, w) / np.sum(w * d_r, axis=-1)[:, None]
-        return np.einsum("mij,mj->mi", W, g).ravel()
-
-    x0 = np.zeros(n_par)
-    res = least_squares(residuals, x0, jac="3-point", method="trf", x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    if res.status <= 0 or not np.all(np.isfinite(res.x)):
-        raise HeadCalibrationError(f"the joint refinement did not converge ({res.message}); "
-                                   f"check the observations (corner order, steps, directions)")
-    x = res.x
-    r = res.fun
-    J = res.jac
-    m = r.size
-    dof = m - n_par
-    if dof <= 0:
-        raise HeadCalibrationError(f"{m} residuals for {n_par} parameters: not enough corners")
-    JtJ = J.T @ J
-    scale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
-    Jn = JtJ / np.outer(scale, scale)
-    cond = np.linalg.cond(Jn)
-    if not np.isfinite(cond) or cond > 1e12:
-        raise HeadCalibrationError(f"the scan does not determine every head parameter (condition number "
-                                   f"{cond:.3g} of the normal equations); scan a wider range in both directions")
-    Ainv = np.linalg.inv(Jn) / np.outer(scale, scale)                    # (JᵀJ)⁻¹
-    s2 = float(r @ r) / dof
-    s2_view = s2_lin = s2_quad = 0.0
-    if error_model == "view":
-        P2 = Pk[:, :2]
-        lo, hi = P2.min(axis=0), P2.max(axis=0)
-        xi = 2.0 * (P2 - lo) / np.where(hi > lo, hi - lo, 1.0) - 1.0
-        step_group = np.unique(steps, return_inverse=True)[1].ravel()
-        Zs = _view_effects(view_of, xi, V) + _view_effects(step_group[view_of], xi, int(step_group.max()) + 1)
-        comps = _variance_components(J, r, Ainv, Zs)
-        s2 = float(comps[0])
-        s2_effects = comps[1:]
-        JZ = [np.asarray((Z.T @ J).T) for Z in Zs]
-        Sigma_J = s2 * JtJ
-        for v2, JZt in zip(s2_effects, JZ):
-            Sigma_J = Sigma_J + v2 * (JZt @ JZt.T)
-        cov_x = Ainv @ Sigma_J @ Ainv
-        s2_view, s2_lin, s2_quad = (float(s2_effects[j] + s2_effects[j + 3]) for j in range(3))
-    else:
-        cov_x = s2 * Ainv
-
-    # ---------------------------------------------------------------- derived quantities and their covariance
+    # method steps 1 and 2: views, rays, initialisation
+    used, rejected = _select_views(observations, P_board.shape[0], min_corners)
+    steps, dirs, ang_nom = _scan_positions(used, step_deg, min_range_deg, fix_beta, estimate_step_scale)
+    rays = _corner_rays(used, P_board, rcam, min_corners)
+    T_bh = _initial_head_poses(used, rays, HeadKinematics.from_head_spec(head), T_hc, T_bb, steps, dirs,
+                               max_init_deviation_deg)
+    model = _initial_model(T_bh, ang_nom, dirs, backlash_deg, estimate_step_scale, T_hc, T_bb)
+    # method steps 3 and 4: whitening, joint refinement, uncertainty
+    E, W = _whitening(rays, rcam, invert(T_bh @ T_hc) @ T_bb)
+    res = _refine(model, rays, E, W, max_nfev)
+    x, r = res.x, res.fun
+    cov_x, dof, s2, s2_view, s2_lin, s2_quad = _covariance(res.jac, r, error_model, rays, steps, len(used))
     R_design = np.asarray(head.T_body_head0, dtype=float)[:3, :3]
-    R0_hat = unpack(x)[0]
+    f0, cov_d, sd = _derived(model, x, cov_x, R_design)
 
-    def derived(xx):
-        R0x, t0x, a, c, beta, k = unpack(xx)
-        c_close = c - np.dot(a, c) * a
-        th0 = zero_offset_deg_from(a, R_design, R0x)
-        drot = rotvec_from_R(R0x @ R0_hat.T)
-        return np.concatenate([a, c_close, [th0, beta, k], drot, t0x])
-
-    names = ("axis_body_x", "axis_body_y", "axis_body_z", "axis_point_body_x_m", "axis_point_body_y_m",
-             "axis_point_body_z_m", "zero_offset_deg", "backlash_deg", "step_scale", "step0_rotvec_x_rad",
-             "step0_rotvec_y_rad", "step0_rotvec_z_rad", "step0_t_x_m", "step0_t_y_m", "step0_t_z_m")
-    f0 = derived(x)
-    Jd = np.empty((f0.size, n_par))
-    for j in range(n_par):
-        hj = 1e-7 * max(1.0, abs(x[j]))
-        xp, xm = x.copy(), x.copy()
-        xp[j] += hj
-        xm[j] -= hj
-        Jd[:, j] = (derived(xp) - derived(xm)) / (2 * hj)
-    cov_d = Jd @ cov_x @ Jd.T
-    sd = np.sqrt(np.maximum(np.diag(cov_d), 0.0))
-
-    R0x, t0x, a, c, beta, k = unpack(x)
-    T_step0 = make_transform(R0x, t0x)
+    R0x, t0x, a, c, beta, k = model.unpack(x)
     c_close = c - np.dot(a, c) * a
     th0 = float(f0[6])
     mis = float(np.degrees(np.linalg.norm(rotvec_from_R(
         R0x @ (R_from_rotvec(math.radians(th0) * a) @ R_design).T))))
-
-    # residual figures
-    rr = r.reshape(-1, 2)
-    w = model_points(x) - o_r
-    perp = w - np.sum(w * d_r, axis=-1)[:, None] * d_r
-    dist = np.linalg.norm(perp, axis=-1)
-    per_view = []
-    for i, o in enumerate(used):
-        mm = view_of == i
-        e = np.sum(rr[mm] ** 2, axis=1)
-        per_view.append({"name": o.name, "step": int(o.step), "direction": int(o.direction),
-                         "n_corners": int(mm.sum()), "rms_px": float(np.sqrt(np.mean(e) / 2.0)),
-                         "max_px": float(np.sqrt(np.max(e))), "rms_m": float(np.sqrt(np.mean(dist[mm] ** 2)))})
-    view_rms = np.array([v["rms_px"] for v in per_view])
-    limit = max(float(max_view_rms_px), 5.0 * float(np.median(view_rms)))
-    bad = [f"{v['name']} ({v['rms_px']:.3g} px)" for v in per_view if v["rms_px"] > limit]
-    if bad:
-        raise HeadCalibrationError(
-            f"views {', '.join(bad)} do not fit the head model (RMS above {limit:.3g} px; median view "
-            f"{np.median(view_rms):.3g} px): wrong corner order, or a wrong step / direction label? "
-            f"Fix or drop them")
-
+    per_view, dist = _view_figures(model, x, rays, r, used, max_view_rms_px)
     return HeadCalibration(
-        axis_body=a, axis_point_body_m=c_close, T_body_head_step0=T_step0,
+        axis_body=a, axis_point_body_m=c_close, T_body_head_step0=make_transform(R0x, t0x),
         step_deg=step_deg * k, step_deg_nominal=step_deg, step_scale=k, backlash_deg=float(beta),
         zero_offset_deg=th0, design_misalignment_deg=mis, T_body_head0_design=np.asarray(head.T_body_head0).copy(),
         axis_body_sigma=sd[0:3], axis_angle_sigma_deg=float(np.degrees(np.sqrt(np.trace(cov_d[0:3, 0:3])))),
         axis_point_body_sigma_m=sd[3:6], step0_rotvec_sigma_deg=np.degrees(sd[9:12]), step0_t_sigma_m=sd[12:15],
         backlash_sigma_deg=0.0 if fix_beta else float(sd[7]), zero_offset_sigma_deg=float(sd[6]),
         step_scale_sigma=float(sd[8]) if estimate_step_scale else 0.0,
-        covariance=cov_d, derived_names=names,
+        covariance=cov_d, derived_names=_DERIVED_NAMES,
         rms_px=float(np.sqrt(np.mean(r ** 2))), sigma0_px=math.sqrt(s2),
         view_shift_sigma_px=math.sqrt(s2_view), view_trend_sigma_px=math.sqrt(s2_lin),
         view_quadratic_sigma_px=math.sqrt(s2_quad), error_model=error_model, rms_m=float(np.sqrt(np.mean(dist ** 2))),
-        n_views=V, n_corners=int(Q.shape[0]), dof=int(dof), per_view=tuple(per_view), rejected=rejected,
-        backlash_fixed=fix_beta, step_scale_estimated=bool(estimate_step_scale), sector_deg=tuple(head.sector_deg),
-        nfev=int(res.nfev))
+        n_views=len(used), n_corners=int(rays.q_px.shape[0]), dof=int(dof), per_view=tuple(per_view),
+        rejected=rejected, backlash_fixed=fix_beta, step_scale_estimated=bool(estimate_step_scale),
+        sector_deg=tuple(head.sector_deg), nfev=int(res.nfev))

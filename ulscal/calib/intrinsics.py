@@ -502,6 +502,240 @@ def _holdout_names(spec, names: list[str]) -> list[str]:
     return names[len(names) - k:] if k else []
 
 
+def _corner_id_arrays(corner_ids, imgs, names) -> list:
+    """Per view, the corner ids as int arrays: ``corner_ids`` checked against the views, or 0..N-1.
+
+    Raises
+    ------
+    CalibrationError
+        Not one id array per view, or one of the wrong length.
+    """
+    if corner_ids is None:
+        return [np.arange(q.shape[0]) for q in imgs]
+    if len(corner_ids) != len(imgs):
+        raise CalibrationError(f"{len(corner_ids)} corner-id arrays for {len(imgs)} views")
+    ids = [np.asarray(c, dtype=int).ravel() for c in corner_ids]
+    for nm, c, q in zip(names, ids, imgs):
+        if c.size != q.shape[0]:
+            raise CalibrationError(f"{nm}: {c.size} corner ids for {q.shape[0]} corners")
+    return ids
+
+
+def _initial_guess(objs, camera_guess: CameraModel | None, ndist: int):
+    """``(K0, dist0)`` for OpenCV from ``camera_guess`` (distortion padded or cut to ``ndist``
+    terms), or ``(None, None)``: OpenCV initialises a planar target itself.
+
+    Raises
+    ------
+    CalibrationError
+        Non-planar object points without a guess.
+    """
+    planar = all(np.all(np.abs(o[:, 2]) <= 1e-12 * max(1.0, float(np.abs(o).max()))) for o in objs)
+    if camera_guess is not None:
+        K0, dist0 = camera_guess.to_opencv()
+        return K0, np.concatenate([dist0, np.zeros(max(0, ndist - dist0.size))])[:ndist]
+    if not planar:
+        raise CalibrationError("the object points are not all in the z = 0 plane of their board: OpenCV can only "
+                               "initialise a planar target; give camera_guess for a non-planar rig")
+    return None, None
+
+
+def _calibrate_rejecting_outliers(objs, imgs, names, size, flags, ndist, K0, dist0,
+                                  outlier_rule: OutlierRule | None):
+    """The main calibration, redone without the views that `OutlierRule` drops.
+
+    Parameters
+    ----------
+    objs, imgs : list of ndarray
+        Per view, (N, 3) board points and (N, 2) pixels (checked).
+    names : list of str
+    size : (int, int)
+    flags, ndist : int
+        OpenCV flags and number of distortion terms of the model (`_flags`).
+    K0, dist0 : ndarray or None
+        Initial intrinsics (`_initial_guess`).
+    outlier_rule : OutlierRule or None
+        None: one calibration, nothing dropped.
+
+    Returns
+    -------
+    run : _Run
+        The last calibration (on the views kept).
+    active : list of int
+        Indices of the views kept.
+    rejected : dict str → str
+        Dropped view → reason.
+    rejected_rms : dict str → float
+        Dropped view → its RMS in the round that dropped it.
+    rounds : list of dict
+        One entry per round.
+
+    Raises
+    ------
+    CalibrationError
+        A calibration fails, or the rule would drop too many views (``max_fraction``, `MIN_VIEWS`).
+    """
+    active = list(range(len(names)))
+    rejected: dict[str, str] = {}
+    rejected_rms: dict[str, float] = {}
+    rounds: list[dict] = []
+    max_rounds = outlier_rule.max_rounds if outlier_rule else 0
+    for rnd in range(max_rounds + 1):
+        run = _calibrate_once([objs[i] for i in active], [imgs[i] for i in active], size, flags, ndist, K0, dist0)
+        entry = {"round": rnd, "n_views": len(active), "rms_px": run.rms,
+                 "median_view_rms_px": float(np.median(run.view_rms))}
+        if outlier_rule is None:
+            rounds.append(entry)
+            break
+        thr = outlier_rule.threshold_px(run.view_rms)
+        bad = [active[k] for k in np.flatnonzero(run.view_rms > thr)]
+        entry.update(threshold_px=thr, dropped=[names[i] for i in bad])
+        rounds.append(entry)
+        if not bad or rnd == max_rounds:
+            if bad:
+                entry["dropped"] = []
+                entry["note"] = "round limit reached: views above the threshold kept"
+            break
+        remaining = len(active) - len(bad)
+        n_total_rejected = len(rejected) + len(bad)
+        if remaining < MIN_VIEWS or n_total_rejected > outlier_rule.max_fraction * len(names):
+            listing = ", ".join(f"{names[i]} ({run.view_rms[active.index(i)]:.3f} px)" for i in bad)
+            raise CalibrationError(
+                f"outlier rejection would drop {n_total_rejected} of {len(names)} views ({listing}; threshold "
+                f"{thr:.3f} px), leaving {remaining}: the views are inconsistent — check the target size and that "
+                "all images come from one camera with fixed focus and zoom")
+        for i in bad:
+            k = active.index(i)
+            rejected_rms[names[i]] = float(run.view_rms[k])
+            rejected[names[i]] = (f"outlier: view RMS {run.view_rms[k]:.3f} px > threshold {thr:.3f} px "
+                                  f"({outlier_rule.factor:g} × median {np.median(run.view_rms):.3f} px, "
+                                  f"floor {outlier_rule.floor_px:g} px), round {rnd}")
+        active = [i for i in active if i not in bad]
+    return run, active, rejected, rejected_rms, rounds
+
+
+def _parameter_sigmas(u_objs, run: _Run, ndist: int, free_dist: tuple):
+    """Values, σ and covariance of the intrinsics of ``run``, and OpenCV's σ beside them.
+
+    Parameters
+    ----------
+    u_objs : list of ndarray
+        Board points of the views of ``run``.
+    run : _Run
+    ndist : int
+        Distortion terms of the model.
+    free_dist : tuple of str
+        The estimated ones.
+
+    Returns
+    -------
+    param_names, free : tuple of str
+    params, sigma, sigma_opencv : ndarray, shape (P,)
+        σ from the Jacobian (`_jacobian_covariance`), 0 for fixed terms.
+    cov : ndarray, shape (P, P)
+    s2 : float
+        Residual variance per coordinate, px².
+    notes : list of str
+        A note where OpenCV's σ differ from the Jacobian ones by more than 5 %.
+    """
+    param_names = _ALL_NAMES[: 4 + ndist]
+    free = ("fx_px", "fy_px", "cx_px", "cy_px") + tuple(free_dist)
+    free_idx = [param_names.index(p) for p in free]
+    cov_free, s2 = _jacobian_covariance(u_objs, run, free_idx, ndist)
+    P = len(param_names)
+    cov = np.zeros((P, P))
+    cov[np.ix_(free_idx, free_idx)] = cov_free
+    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    std_cv = np.zeros(P)
+    std_cv[: min(P, run.std_int.size)] = run.std_int[:P]
+    params = np.concatenate([[run.K[0, 0], run.K[1, 1], run.K[0, 2], run.K[1, 2]], run.dist])
+    notes = []
+    free_mask = np.zeros(P, dtype=bool)
+    free_mask[free_idx] = True
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(free_mask & (sigma > 0), std_cv / sigma, 1.0)
+    if np.any(np.abs(ratio - 1.0) > 0.05):
+        worst_k = int(np.argmax(np.abs(ratio - 1.0)))
+        notes.append(f"OpenCV's σ differs from the Jacobian σ by up to {100 * (ratio[worst_k] - 1):+.1f} % "
+                     f"({param_names[worst_k]}); the Jacobian σ is reported")
+    return param_names, free, params, sigma, std_cv, cov, s2, notes
+
+
+def _board_poses(used, run: _Run) -> dict:
+    """View name → ``T_cam_board`` (4, 4) of the views of ``run``."""
+    import cv2
+
+    T_d = {}
+    for n, r, t in zip(used, run.rvecs, run.tvecs):
+        R, _ = cv2.Rodrigues(r)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = t
+        T_d[n] = T
+    return T_d
+
+
+def _worst_residuals(used, ids_d, res_d, img_d, n_worst: int) -> list:
+    """The ``n_worst`` largest residuals over the views ``used``, largest first (ties in view and
+    corner order): ``{"view", "corner", "residual_px", "u_px", "v_px", "du_px", "dv_px"}``."""
+    all_e = [(n, int(ids_d[n][k]), res_d[n][k], img_d[n][k]) for n in used for k in range(res_d[n].shape[0])]
+    mags = np.array([math.hypot(e[2][0], e[2][1]) for e in all_e])
+    order = np.argsort(-mags, kind="stable")[: max(0, int(n_worst))]
+    return [{"view": all_e[k][0], "corner": all_e[k][1], "residual_px": float(mags[k]),
+             "u_px": float(all_e[k][3][0]), "v_px": float(all_e[k][3][1]),
+             "du_px": float(all_e[k][2][0]), "dv_px": float(all_e[k][2][1])} for k in order]
+
+
+def _holdout_figure(h_names, used, obj_d, img_d, size, flags, ndist, K0, dist0, notes: list):
+    """The held-out figure: calibrate without the views ``h_names``, refit only their poses.
+
+    Parameters
+    ----------
+    h_names : list of str
+        The held-out views (among ``used``; none: no figure).
+    used : list of str
+        The views of the main calibration.
+    obj_d, img_d : dict str → ndarray
+        Their board points and pixels.
+    size, flags, ndist, K0, dist0
+        As for the main calibration.
+    notes : list of str
+        Gets a note when too few views would be left for training.
+
+    Returns
+    -------
+    HoldoutResult or None
+
+    Raises
+    ------
+    CalibrationError
+        The training calibration or a pose-only refit fails.
+    """
+    import cv2
+
+    if not h_names:
+        return None
+    train = [n for n in used if n not in h_names]
+    if len(train) < MIN_VIEWS:
+        notes.append(f"no held-out figure: holding out {len(h_names)} views leaves {len(train)} for training "
+                     f"(need ≥ {MIN_VIEWS})")
+        return None
+    tr = _calibrate_once([obj_d[n] for n in train], [img_d[n] for n in train], size, flags, ndist, K0, dist0)
+    sq, cnt, per = 0.0, 0, {}
+    for n in h_names:
+        ok, rv, tv = cv2.solvePnP(obj_d[n].reshape(-1, 1, 3), img_d[n].reshape(-1, 1, 2), tr.K, tr.dist,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            raise CalibrationError(f"{n}: the pose-only refit of the held-out view failed")
+        e = reprojection_residuals(obj_d[n], img_d[n], rv, tv, tr.K, tr.dist)
+        ss = float(np.sum(e * e))
+        per[n] = math.sqrt(ss / e.shape[0])
+        sq += ss
+        cnt += e.shape[0]
+    return HoldoutResult(tuple(train), tuple(h_names), tr.rms, math.sqrt(sq / cnt), per,
+                         CameraModel.from_opencv(tr.K, tr.dist, size))
+
+
 # ------------------------------------------------------------------------------ main entry
 def calibrate_intrinsics(object_points_list, image_points_list, image_size, *, names=None,
                          model: str = "k1k2p1p2k3", outlier_rule: OutlierRule | None = OutlierRule(),
@@ -547,92 +781,16 @@ def calibrate_intrinsics(object_points_list, image_points_list, image_size, *, n
         guess, a calibration that fails or diverges, or outlier rejection that would leave too
         few views.
     """
-    import cv2
-
     objs, imgs, names, size = _check_inputs(object_points_list, image_points_list, image_size, names)
     flags, free_dist, ndist = _flags(model)
-    if corner_ids is None:
-        ids = [np.arange(q.shape[0]) for q in imgs]
-    else:
-        if len(corner_ids) != len(imgs):
-            raise CalibrationError(f"{len(corner_ids)} corner-id arrays for {len(imgs)} views")
-        ids = [np.asarray(c, dtype=int).ravel() for c in corner_ids]
-        for nm, c, q in zip(names, ids, imgs):
-            if c.size != q.shape[0]:
-                raise CalibrationError(f"{nm}: {c.size} corner ids for {q.shape[0]} corners")
-    planar = all(np.all(np.abs(o[:, 2]) <= 1e-12 * max(1.0, float(np.abs(o).max()))) for o in objs)
-    K0 = dist0 = None
-    if camera_guess is not None:
-        K0, dist0 = camera_guess.to_opencv()
-        dist0 = np.concatenate([dist0, np.zeros(max(0, ndist - dist0.size))])[:ndist]
-    elif not planar:
-        raise CalibrationError("the object points are not all in the z = 0 plane of their board: OpenCV can only "
-                               "initialise a planar target; give camera_guess for a non-planar rig")
-
-    # -------- main calibration with outlier rejection
-    active = list(range(len(names)))
-    rejected: dict[str, str] = {}
-    rejected_rms: dict[str, float] = {}
-    rounds: list[dict] = []
-    max_rounds = outlier_rule.max_rounds if outlier_rule else 0
-    for rnd in range(max_rounds + 1):
-        run = _calibrate_once([objs[i] for i in active], [imgs[i] for i in active], size, flags, ndist, K0, dist0)
-        entry = {"round": rnd, "n_views": len(active), "rms_px": run.rms,
-                 "median_view_rms_px": float(np.median(run.view_rms))}
-        if outlier_rule is None:
-            rounds.append(entry)
-            break
-        thr = outlier_rule.threshold_px(run.view_rms)
-        bad = [active[k] for k in np.flatnonzero(run.view_rms > thr)]
-        entry.update(threshold_px=thr, dropped=[names[i] for i in bad])
-        rounds.append(entry)
-        if not bad or rnd == max_rounds:
-            if bad:
-                entry["dropped"] = []
-                entry["note"] = "round limit reached: views above the threshold kept"
-            break
-        remaining = len(active) - len(bad)
-        n_total_rejected = len(rejected) + len(bad)
-        if remaining < MIN_VIEWS or n_total_rejected > outlier_rule.max_fraction * len(names):
-            listing = ", ".join(f"{names[i]} ({run.view_rms[active.index(i)]:.3f} px)" for i in bad)
-            raise CalibrationError(
-                f"outlier rejection would drop {n_total_rejected} of {len(names)} views ({listing}; threshold "
-                f"{thr:.3f} px), leaving {remaining}: the views are inconsistent — check the target size and that "
-                "all images come from one camera with fixed focus and zoom")
-        for i in bad:
-            k = active.index(i)
-            rejected_rms[names[i]] = float(run.view_rms[k])
-            rejected[names[i]] = (f"outlier: view RMS {run.view_rms[k]:.3f} px > threshold {thr:.3f} px "
-                                  f"({outlier_rule.factor:g} × median {np.median(run.view_rms):.3f} px, "
-                                  f"floor {outlier_rule.floor_px:g} px), round {rnd}")
-        active = [i for i in active if i not in bad]
-
+    ids = _corner_id_arrays(corner_ids, imgs, names)
+    K0, dist0 = _initial_guess(objs, camera_guess, ndist)
+    run, active, rejected, rejected_rms, rounds = _calibrate_rejecting_outliers(
+        objs, imgs, names, size, flags, ndist, K0, dist0, outlier_rule)
     used = [names[i] for i in active]
     u_objs = [objs[i] for i in active]
     u_imgs = [imgs[i] for i in active]
-
-    # -------- uncertainties
-    param_names = _ALL_NAMES[: 4 + ndist]
-    free = ("fx_px", "fy_px", "cx_px", "cy_px") + tuple(free_dist)
-    free_idx = [param_names.index(p) for p in free]
-    cov_free, s2 = _jacobian_covariance(u_objs, run, free_idx, ndist)
-    P = len(param_names)
-    cov = np.zeros((P, P))
-    cov[np.ix_(free_idx, free_idx)] = cov_free
-    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    std_cv = np.zeros(P)
-    std_cv[: min(P, run.std_int.size)] = run.std_int[:P]
-    params = np.concatenate([[run.K[0, 0], run.K[1, 1], run.K[0, 2], run.K[1, 2]], run.dist])
-    notes = []
-    free_mask = np.zeros(P, dtype=bool)
-    free_mask[free_idx] = True
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(free_mask & (sigma > 0), std_cv / sigma, 1.0)
-    if np.any(np.abs(ratio - 1.0) > 0.05):
-        worst_k = int(np.argmax(np.abs(ratio - 1.0)))
-        notes.append(f"OpenCV's σ differs from the Jacobian σ by up to {100 * (ratio[worst_k] - 1):+.1f} % "
-                     f"({param_names[worst_k]}); the Jacobian σ is reported")
-
+    param_names, free, params, sigma, std_cv, cov, s2, notes = _parameter_sigmas(u_objs, run, ndist, free_dist)
     camera = CameraModel.from_opencv(run.K, run.dist, size)
 
     # -------- per-view figures
@@ -641,45 +799,11 @@ def calibrate_intrinsics(object_points_list, image_points_list, image_size, *, n
     img_d = dict(zip(used, u_imgs))
     res_d = dict(zip(used, run.residuals))
     ids_d = {names[i]: ids[i] for i in active}
-    T_d = {}
-    for n, r, t in zip(used, run.rvecs, run.tvecs):
-        R, _ = cv2.Rodrigues(r)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = t
-        T_d[n] = T
-    all_e = [(n, int(ids_d[n][k]), res_d[n][k], img_d[n][k]) for n in used for k in range(res_d[n].shape[0])]
-    mags = np.array([math.hypot(e[2][0], e[2][1]) for e in all_e])
-    order = np.argsort(-mags, kind="stable")[: max(0, int(n_worst))]
-    worst = [{"view": all_e[k][0], "corner": all_e[k][1], "residual_px": float(mags[k]),
-              "u_px": float(all_e[k][3][0]), "v_px": float(all_e[k][3][1]),
-              "du_px": float(all_e[k][2][0]), "dv_px": float(all_e[k][2][1])} for k in order]
+    T_d = _board_poses(used, run)
+    worst = _worst_residuals(used, ids_d, res_d, img_d, n_worst)
     cov_frac, cov_grid = corner_coverage(u_imgs, size, coverage_grid)
-
-    # -------- held-out figure
-    hold = None
-    h_names = _holdout_names(holdout, names)
-    h_names = [n for n in h_names if n in view_rms]
-    if h_names:
-        train = [n for n in used if n not in h_names]
-        if len(train) < MIN_VIEWS:
-            notes.append(f"no held-out figure: holding out {len(h_names)} views leaves {len(train)} for training "
-                         f"(need ≥ {MIN_VIEWS})")
-        else:
-            tr = _calibrate_once([obj_d[n] for n in train], [img_d[n] for n in train], size, flags, ndist, K0, dist0)
-            sq, cnt, per = 0.0, 0, {}
-            for n in h_names:
-                ok, rv, tv = cv2.solvePnP(obj_d[n].reshape(-1, 1, 3), img_d[n].reshape(-1, 1, 2), tr.K, tr.dist,
-                                          flags=cv2.SOLVEPNP_ITERATIVE)
-                if not ok:
-                    raise CalibrationError(f"{n}: the pose-only refit of the held-out view failed")
-                e = reprojection_residuals(obj_d[n], img_d[n], rv, tv, tr.K, tr.dist)
-                ss = float(np.sum(e * e))
-                per[n] = math.sqrt(ss / e.shape[0])
-                sq += ss
-                cnt += e.shape[0]
-            hold = HoldoutResult(tuple(train), tuple(h_names), tr.rms, math.sqrt(sq / cnt), per,
-                                 CameraModel.from_opencv(tr.K, tr.dist, size))
+    h_names = [n for n in _holdout_names(holdout, names) if n in view_rms]
+    hold = _holdout_figure(h_names, used, obj_d, img_d, size, flags, ndist, K0, dist0, notes)
 
     return IntrinsicsResult(
         camera=camera, model=model, image_size=size, param_names=param_names, params=params, sigma=sigma,

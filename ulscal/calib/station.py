@@ -149,31 +149,37 @@ def rig_pose_from_image(image, path, rig_model, camera, T_cam_rig_guess=None, *,
     return (pose, X, Q) if with_corners else pose
 
 
-# ----------------------------------------------------------------------------- the station
-def run_station(images_dir, out_path, *, device: str, rig: str | None = None, report_dir=None,
-                thresholds: Thresholds | None = None, serial: str | None = None, progress: bool = True,
-                command_line=None) -> StationResult:
-    """Run the whole station (see the module docstring); returns the result with the verdict.
+# ----------------------------------------------------------------------------- the station's steps
+@dataclass(frozen=True, eq=False)
+class _RigHome:
+    """The rig's laser-off/on pair at its home (mounting) stop and the rig's design pose in the camera."""
+
+    off_path: Path
+    on_path: Path
+    off: np.ndarray
+    on: np.ndarray
+    T_cam_rig_design: np.ndarray
+
+
+def _station_inputs(images: Path, device: str, rig: str | None):
+    """``station.json`` of the folder ``images``, the device, the rig model and the board target.
+
+    Returns
+    -------
+    meta : dict
+    dev : DeviceProfile
+    rig_model : the calibration rig (`ulscal.jigs.models.load_jig`)
+    target : the board target of the intrinsics views
 
     Raises
     ------
     CalibrationError
-        Missing or bad input (names the file and what to do); no calibration file is written.
+        ``station.json`` missing, not JSON, of another schema, or a bad ``board_target``.
     """
-
-    from ulscal.calib.calfile import calibration_from_intrinsics, write_calibration
-    from ulscal.calib.detect import detect_corners, detect_folder, duplicate_views, load_image
-    from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
-    from ulscal.calib.intrinsics import calibrate_intrinsics
-    from ulscal.calib.laser_plane import RigStop, calibrate_laser_plane_stops
-    from ulscal.jigs.targets import TargetSpecError, parse_target
-    from ulscal.geometry.transforms import invert
     from ulscal.jigs.models import load_jig
+    from ulscal.jigs.targets import TargetSpecError, parse_target
     from ulscal.scanner.device import load_device
 
-    t0 = time.perf_counter()
-    thresholds = thresholds or Thresholds()
-    images = Path(images_dir)
     meta_path = images / "station.json"
     if not meta_path.exists():
         raise CalibrationError(f"{meta_path}: missing: a station folder holds station.json, boards/, rig/ and head/ "
@@ -185,16 +191,38 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     if meta.get("schema") != STATION_SCHEMA:
         raise CalibrationError(f"{meta_path}: schema is {meta.get('schema')!r}, expected {STATION_SCHEMA!r}")
     dev = load_device(device)
-    serial = serial or meta.get("serial_number") or dev.serial_number
     rig_model = load_jig(rig or meta.get("rig") or f"calibration_rig_{dev.name}")
     try:
         target = parse_target(meta.get("board_target", "chessboard:9x6:30mm"), what="board_target")
     except TargetSpecError as e:
         raise CalibrationError(f"{meta_path}: {e}") from None
-    checks: list = []
-    figures: dict = {}
+    return meta, dev, rig_model, target
 
-    # 1. intrinsics
+
+def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, checks: list, thresholds: Thresholds):
+    """Step 1: the intrinsics from the board views and the rig's home view, with their checks.
+
+    A first calibration on the distinct board views (copies of one pose are one view) gives the
+    camera that finds the rig's corners; the rig's home view then joins the board views. It goes
+    first, so that the held-out views (the last ones) stay board views.
+
+    Returns
+    -------
+    det : the board folder's detections (`detect_folder`)
+    rejected : dict
+        Board image → reason (detection failures and duplicate views).
+    intr : IntrinsicsResult
+    home : _RigHome
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than 3 distinct board views, or a failing detection / calibration.
+    """
+    from ulscal.calib.detect import detect_folder, duplicate_views, load_image
+    from ulscal.calib.intrinsics import calibrate_intrinsics
+    from ulscal.geometry.transforms import invert
+
     det = detect_folder(images / "boards", target, progress=progress)
     dup = duplicate_views(det.detections)                 # copies of one pose are one view
     ds = [d for d in det.detections if d.file not in dup]
@@ -207,15 +235,12 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     intr0 = calibrate_intrinsics([d.object_points for d in ds], [d.corners_px for d in ds], ds[0].image_size,
                                  names=[d.file for d in ds], holdout=hold)
     # The rig's home view joins them: its two perpendicular plates (a non-planar target) fix the
-    # principal point and the focal length better than planar views alone. It goes first, so
-    # that the held-out views (the last ones) stay board views.
-    from ulscal.calib.laser_plane import slide_axis_rig
-
+    # principal point and the focal length better than planar views alone.
     off_path, on_path = images / "rig" / "laser_off.png", images / "rig" / "laser_on.png"
-    off = load_image(off_path)
-    on = load_image(on_path)
-    T_cam_rig_design = invert(np.asarray(rig_model.mount["T_rig_head"]) @ dev.T_head_cam_design)
-    _, X0, Q0 = rig_pose_from_image(off, off_path, rig_model, intr0.camera, T_cam_rig_design, with_corners=True)
+    home = _RigHome(off_path, on_path, load_image(off_path), load_image(on_path),
+                    invert(np.asarray(rig_model.mount["T_rig_head"]) @ dev.T_head_cam_design))
+    _, X0, Q0 = rig_pose_from_image(home.off, off_path, rig_model, intr0.camera, home.T_cam_rig_design,
+                                    with_corners=True)
     rig_view = f"rig/{off_path.name}"
     intr = calibrate_intrinsics([X0] + [d.object_points for d in ds], [Q0] + [d.corners_px for d in ds],
                                 ds[0].image_size, names=[rig_view] + [d.file for d in ds], holdout=hold,
@@ -227,15 +252,33 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     _check(checks, "corner coverage", intr.coverage, thresholds.coverage_min, kind="min")
     _check(checks, "focal length σ/f", max(intr.sigma_of("fx_px") / cam.fx_px, intr.sigma_of("fy_px") / cam.fy_px),
            thresholds.focal_sigma_rel_max)
+    return det, rej, intr, home
 
-    # 2. camera pose in the rig → T_head_cam
-    pose, X0, Q0 = rig_pose_from_image(off, off_path, rig_model, cam, T_cam_rig_design, with_corners=True)
+
+def _station_laser_plane(images: Path, meta: dict, rig_model, home: _RigHome, intr, checks: list,
+                         thresholds: Thresholds):
+    """Steps 2 and 3: the camera pose in the rig (hence ``T_head_cam``), then the laser plane from
+    every rig stop (the first is the mounting position), with their checks.
+
+    Returns
+    -------
+    pose : PoseEstimate
+        ``T_cam_rig`` at the home stop.
+    T_head_cam : ndarray, shape (4, 4)
+    lp : the laser plane (`calibrate_laser_plane_stops`)
+    """
+    from ulscal.calib.detect import load_image
+    from ulscal.calib.laser_plane import RigStop, calibrate_laser_plane_stops, slide_axis_rig
+    from ulscal.geometry.transforms import invert
+
+    cam = intr.camera
+    pose, X0, Q0 = rig_pose_from_image(home.off, home.off_path, rig_model, cam, home.T_cam_rig_design,
+                                       with_corners=True)
     T_rig_cam = invert(pose.T_cam_obj)
     T_head_cam = invert(np.asarray(rig_model.mount["T_rig_head"])) @ T_rig_cam
     _check(checks, "rig pose RMS", pose.rms_px, thresholds.rig_pose_rms_px_max, unit="px")
 
-    # 3. laser plane, from every rig stop (the first is the mounting position above)
-    stops = [RigStop(on, off, pose, (str(on_path), str(off_path)), X0, Q0)]
+    stops = [RigStop(home.on, home.off, pose, (str(home.on_path), str(home.off_path)), X0, Q0)]
     for st in meta.get("rig_stops", [])[1:]:
         p_off, p_on = images / "rig" / st["laser_off"], images / "rig" / st["laser_on"]
         im_off, im_on = load_image(p_off), load_image(p_on)
@@ -250,36 +293,58 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     _check(checks, "laser plane RMS", lp.rms_m, thresholds.plane_rms_m_max, unit="m")
     _check(checks, "laser plane normal σ", np.degrees(lp.normal_sigma_rad), thresholds.plane_normal_sigma_deg_max, unit="deg")
     _check(checks, "laser plane offset σ", lp.offset_sigma_m, thresholds.plane_offset_sigma_m_max, unit="m")
+    return pose, T_head_cam, lp
 
-    # 4. head geometry from the head scan (through the camera port, in air)
-    head_meta = meta.get("head_scan")
-    head_res = None
-    if head_meta:
-        fixture = load_head_fixture(head_meta["fixture"])
-        obs = []
-        for fr in head_meta["frames"]:
-            p = images / "head" / fr["file"]
-            try:
-                d = detect_corners(load_image(p), fixture.target, name=p.name, path=str(p))
-                corners = np.full((len(fixture.target.corners_board()), 2), 0.0)
-                vis = np.zeros(len(corners), dtype=bool)
-                corners[d.ids] = d.corners_px
-                vis[d.ids] = True
-            except CalibrationError:
-                corners, vis = None, None
-            obs.append(HeadObservation(int(fr["step"]), int(fr["direction"]), corners, vis, p.name))
-        port = dev.camera_port_model(1.0)
-        head_res = calibrate_head(dev, fixture, obs, T_head_cam=T_head_cam, camera=cam, port=port)
-        hd = head_res.to_dict()
-        _check(checks, "head scan RMS", float(hd.get("rms_m", 0.0)), thresholds.head_rms_m_max, unit="m")
-        _check(checks, "gear backlash", float(hd.get("backlash_deg", 0.0)) * 60.0, thresholds.backlash_arcmin_max, unit="arcmin")
 
-    # 5. calibration file, verdict, report
+def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list, thresholds: Thresholds):
+    """Step 4: the head geometry from the head scan (through the camera port, in air), with its
+    checks; None without a ``head_scan`` in ``station.json``. A frame whose board is not found
+    goes in as not found (`calibrate_head` lists it as rejected)."""
+    from ulscal.calib.detect import detect_corners, load_image
+    from ulscal.calib.head import HeadObservation, calibrate_head, load_head_fixture
+
+    if not head_meta:
+        return None
+    fixture = load_head_fixture(head_meta["fixture"])
+    obs = []
+    for fr in head_meta["frames"]:
+        p = images / "head" / fr["file"]
+        try:
+            d = detect_corners(load_image(p), fixture.target, name=p.name, path=str(p))
+            corners = np.full((len(fixture.target.corners_board()), 2), 0.0)
+            vis = np.zeros(len(corners), dtype=bool)
+            corners[d.ids] = d.corners_px
+            vis[d.ids] = True
+        except CalibrationError:
+            corners, vis = None, None
+        obs.append(HeadObservation(int(fr["step"]), int(fr["direction"]), corners, vis, p.name))
+    port = dev.camera_port_model(1.0)
+    head_res = calibrate_head(dev, fixture, obs, T_head_cam=T_head_cam, camera=cam, port=port)
+    hd = head_res.to_dict()
+    _check(checks, "head scan RMS", float(hd.get("rms_m", 0.0)), thresholds.head_rms_m_max, unit="m")
+    _check(checks, "gear backlash", float(hd.get("backlash_deg", 0.0)) * 60.0, thresholds.backlash_arcmin_max, unit="arcmin")
+    return head_res
+
+
+def _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial: str, target, rejected: dict, command_line,
+                      checks: list):
+    """Step 5: the calibration document of the station run, with its verdict (not yet validated).
+
+    Returns
+    -------
+    doc : dict
+    passed : bool
+        Every check passed.
+    figures : dict
+        The station's figures (also in ``doc["provenance"]["figures"]``).
+    """
+    from ulscal.calib.calfile import calibration_from_intrinsics
+
     laser_section = {"frame": "cam", "normal": lp.normal_cam.tolist(), "offset_m": lp.offset_cam_m,
                      "sigma_normal_rad": lp.normal_sigma_rad, "sigma_offset_m": lp.offset_sigma_m,
                      "rms_m": lp.rms_m, "n_points": lp.n_points}
     cal = calibration_from_intrinsics(intr, serial_number=serial, device=dev, target=target.to_dict(),
-                                      images_rejected=rej, command_line=command_line,
+                                      images_rejected=rejected, command_line=command_line,
                                       laser_plane=laser_section)
     doc = cal.to_dict()
     doc["T_head_cam"] = {"source": "calibration:station", "matrix": T_head_cam.tolist()}
@@ -291,16 +356,41 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
         doc["stepper"]["backlash_arcmin"] = float(hd["backlash_deg"]) * 60.0
         doc["stepper"]["source"] = "calibration:station (backlash); device_profile (constants)"
     passed = all(c["pass"] for c in checks)
-    figures.update({"intrinsics_rms_px": intr.rms_px, "rig_pose_rms_px": pose.rms_px,
-                    "laser_plane_normal_sigma_deg": float(np.degrees(lp.normal_sigma_rad)),
-                    "laser_plane_offset_sigma_m": lp.offset_sigma_m, "laser_plane_rms_m": lp.rms_m})
+    figures = {"intrinsics_rms_px": intr.rms_px, "rig_pose_rms_px": pose.rms_px,
+               "laser_plane_normal_sigma_deg": float(np.degrees(lp.normal_sigma_rad)),
+               "laser_plane_offset_sigma_m": lp.offset_sigma_m, "laser_plane_rms_m": lp.rms_m}
     doc["provenance"]["figures"].update(figures)
     doc["provenance"]["verdict"] = "PASS" if passed else "FAIL"
     doc["provenance"]["checks"] = checks
     doc["provenance"]["notes"] = list(doc["provenance"].get("notes", [])) + [
         f"station verdict: {'PASS' if passed else 'FAIL'} ({sum(c['pass'] for c in checks)}/{len(checks)} checks)"]
-    from ulscal.calib.calfile import Calibration, validate_calibration
+    return doc, passed, figures
 
+
+# ----------------------------------------------------------------------------- the station
+def run_station(images_dir, out_path, *, device: str, rig: str | None = None, report_dir=None,
+                thresholds: Thresholds | None = None, serial: str | None = None, progress: bool = True,
+                command_line=None) -> StationResult:
+    """Run the whole station (see the module docstring); returns the result with the verdict.
+
+    Raises
+    ------
+    CalibrationError
+        Missing or bad input (names the file and what to do); no calibration file is written.
+    """
+    from ulscal.calib.calfile import Calibration, validate_calibration, write_calibration
+
+    t0 = time.perf_counter()
+    thresholds = thresholds or Thresholds()
+    images = Path(images_dir)
+    meta, dev, rig_model, target = _station_inputs(images, device, rig)
+    serial = serial or meta.get("serial_number") or dev.serial_number
+    checks: list = []
+    det, rej, intr, home = _station_intrinsics(images, target, rig_model, dev, progress, checks, thresholds)
+    pose, T_head_cam, lp = _station_laser_plane(images, meta, rig_model, home, intr, checks, thresholds)
+    head_res = _station_head(images, meta.get("head_scan"), dev, T_head_cam, intr.camera, checks, thresholds)
+    doc, passed, figures = _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial, target, rej,
+                                             command_line, checks)
     validate_calibration(doc, require_checksum=False)
     cal = Calibration(doc)
     write_calibration(out_path, cal)
