@@ -85,6 +85,125 @@ def _open_port(port: str, baud: int):
         raise MsisCaptureError(f"cannot open {port}: {e}; check the device path (ls /dev/ttyUSB*) or the URL") from None
 
 
+class _HeadLink:
+    """The serial line to the head, every byte recorded in the capture file before it is parsed.
+
+    Parameters
+    ----------
+    ser : serial.Serial
+        The open port.
+    writer : MsisRawWriter
+        The capture file.
+    parser : StreamParser
+    got : dict
+        Updated as packets arrive: ``beams`` (mtHeadData count), ``last`` (the last `HeadData`),
+        ``alive`` (mtAlive count), ``version`` (the mtVersionData as a dict, or None).
+    """
+
+    def __init__(self, ser, writer: MsisRawWriter, parser: StreamParser, got: dict):
+        self.ser, self.writer, self.parser, self.got = ser, writer, parser, got
+
+    def send(self, data: bytes) -> None:
+        """Record ``data`` as sent to the head, then write it to the port."""
+        self.writer.append(data, direction=TO_HEAD)
+        self.ser.write(data)
+
+    def pump(self, until_s: float, want) -> bool:
+        """Read and record until ``want(packet)`` is true or time runs out (``time.monotonic()`` s)."""
+        got = self.got
+        while time.monotonic() < until_s:
+            data = self.ser.read(1)               # waits at most the port's timeout (50 ms)
+            if not data:
+                continue
+            data += self.ser.read(self.ser.in_waiting)
+            self.writer.append(data, direction=FROM_HEAD)
+            hit = False
+            for p in self.parser.feed(data):
+                if p.msg_type == MT["mtHeadData"]:
+                    got["beams"] += 1
+                    got["last"] = HeadData.from_packet(p)
+                elif p.msg_type == MT["mtAlive"]:
+                    got["alive"] += 1
+                elif p.msg_type == MT["mtVersionData"]:
+                    got["version"] = message_to_dict(VersionData.from_packet(p))
+                hit = hit or want(p)
+            if hit:
+                return True
+        return False
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a folder or whose folder does not exist."""
+    if out.exists() and out.is_dir():
+        raise MsisCaptureError(f"--out {out} is a folder; give a .msisraw file name")
+    if not out.parent.is_dir():
+        raise MsisCaptureError(f"the folder of --out ({out.parent}) does not exist: create it first")
+
+
+def _wake_head(link: _HeadLink, port: str, baud: int, answer_timeout_s: float) -> None:
+    """Ask for the head's version and wait up to ``answer_timeout_s`` (s) for mtVersionData or mtAlive.
+
+    Raises
+    ------
+    HeadSilentError
+        Nothing, or only garbage (a wrong baud rate), came back.
+    """
+    link.send(send_version())
+    if not link.pump(time.monotonic() + answer_timeout_s,
+                     lambda p: p.msg_type in (MT["mtVersionData"], MT["mtAlive"])):
+        parser = link.parser
+        if parser.skipped_bytes:
+            why = (f"{parser.skipped_bytes} bytes arrived but not one SeaNet packet: the baud rate is wrong "
+                   f"(--baud {baud}; SeaNet heads default to 115200 on RS-232) or the port is not a SeaNet head")
+        else:
+            why = f"nothing arrived in {answer_timeout_s:g} s: check the port, the cable, the head's power"
+        raise HeadSilentError(f"no SeaNet head answered on {port}: {why}")
+
+
+def _request_beams(link: _HeadLink, port: str, out: Path, beams: int | None, revolutions: float | None,
+                   duration_s: float | None, progress) -> int:
+    """Ask for beams one at a time until ``beams`` / ``revolutions`` (turns of head travel) /
+    ``duration_s`` (s), the first reached; returns the number of new beams.
+
+    Raises
+    ------
+    HeadStoppedError
+        5 requests in a row unanswered (2 s each).
+    """
+    got = link.got
+    t0 = time.monotonic()
+    travel = 0
+    last_bearing = None
+    misses = 0
+    n_new = 0
+    while True:
+        if beams is not None and n_new >= beams:
+            break
+        if revolutions is not None and travel >= revolutions * UNITS_PER_TURN:
+            break
+        if duration_s is not None and time.monotonic() - t0 >= duration_s:
+            break
+        before = got["beams"]
+        link.send(send_data(int(time.time() * 1000) & 0xFFFFFFFF))
+        if not link.pump(time.monotonic() + 2.0, lambda p: p.msg_type == MT["mtHeadData"]):
+            misses += 1
+            if misses >= 5:
+                raise HeadStoppedError(f"the head stopped answering on {port} (5 requests in a row unanswered); "
+                                       f"{n_new} beams captured are kept in {out}: run the same command again to "
+                                       "resume")
+            continue
+        misses = 0
+        n_new += got["beams"] - before
+        b = got["last"].bearing
+        if last_bearing is not None:
+            d = (b - last_bearing) % UNITS_PER_TURN
+            travel += min(d, UNITS_PER_TURN - d)
+        last_bearing = b
+        if progress is not None:
+            progress(n_new)
+    return n_new
+
+
 def run_capture(port: str, out, settings: CaptureSettings, *, baud: int = 115200, beams: int | None = None,
                 revolutions: float | None = None, duration_s: float | None = None, water: dict | None = None,
                 mounting: str | None = None, answer_timeout_s: float = 5.0, progress=None) -> dict:
@@ -105,10 +224,7 @@ def run_capture(port: str, out, settings: CaptureSettings, *, baud: int = 115200
     """
     cmd = settings.command()
     out = Path(out)
-    if out.exists() and out.is_dir():
-        raise MsisCaptureError(f"--out {out} is a folder; give a .msisraw file name")
-    if not out.parent.is_dir():
-        raise MsisCaptureError(f"the folder of --out ({out.parent}) does not exist: create it first")
+    _check_out(out)
     ser = _open_port(port, baud)
     new_file = not out.exists()
     parser = StreamParser()
@@ -119,74 +235,11 @@ def run_capture(port: str, out, settings: CaptureSettings, *, baud: int = 115200
                                    mounting=mounting)
         writer = MsisRawWriter.open(out, header)
         start_beams = _beams_already(writer)
-
-        def send(data: bytes) -> None:
-            writer.append(data, direction=TO_HEAD)
-            ser.write(data)
-
-        def pump(until_s: float, want) -> bool:
-            """Read and record until ``want(packet)`` is true or time runs out."""
-            while time.monotonic() < until_s:
-                data = ser.read(1)               # waits at most the port's timeout (50 ms)
-                if not data:
-                    continue
-                data += ser.read(ser.in_waiting)
-                writer.append(data, direction=FROM_HEAD)
-                hit = False
-                for p in parser.feed(data):
-                    if p.msg_type == MT["mtHeadData"]:
-                        got["beams"] += 1
-                        got["last"] = HeadData.from_packet(p)
-                    elif p.msg_type == MT["mtAlive"]:
-                        got["alive"] += 1
-                    elif p.msg_type == MT["mtVersionData"]:
-                        got["version"] = message_to_dict(VersionData.from_packet(p))
-                    hit = hit or want(p)
-                if hit:
-                    return True
-            return False
-
-        send(send_version())
-        if not pump(time.monotonic() + answer_timeout_s,
-                    lambda p: p.msg_type in (MT["mtVersionData"], MT["mtAlive"])):
-            if parser.skipped_bytes:
-                why = (f"{parser.skipped_bytes} bytes arrived but not one SeaNet packet: the baud rate is wrong "
-                       f"(--baud {baud}; SeaNet heads default to 115200 on RS-232) or the port is not a SeaNet head")
-            else:
-                why = f"nothing arrived in {answer_timeout_s:g} s: check the port, the cable, the head's power"
-            raise HeadSilentError(f"no SeaNet head answered on {port}: {why}")
+        link = _HeadLink(ser, writer, parser, got)
+        _wake_head(link, port, baud, answer_timeout_s)
         writer.add_event("head", "the head answered", version=got["version"], alive=got["alive"])
-        send(cmd.encode())
-        t0 = time.monotonic()
-        travel = 0
-        last_bearing = None
-        misses = 0
-        n_new = 0
-        while True:
-            if beams is not None and n_new >= beams:
-                break
-            if revolutions is not None and travel >= revolutions * UNITS_PER_TURN:
-                break
-            if duration_s is not None and time.monotonic() - t0 >= duration_s:
-                break
-            before = got["beams"]
-            send(send_data(int(time.time() * 1000) & 0xFFFFFFFF))
-            if not pump(time.monotonic() + 2.0, lambda p: p.msg_type == MT["mtHeadData"]):
-                misses += 1
-                if misses >= 5:
-                    raise HeadStoppedError(f"the head stopped answering on {port} (5 requests in a row unanswered); "
-                                           f"{n_new} beams captured are kept in {out}: run the same command again to "
-                                           "resume")
-                continue
-            misses = 0
-            n_new += got["beams"] - before
-            b = got["last"].bearing
-            if last_bearing is not None:
-                d = (b - last_bearing) % UNITS_PER_TURN
-                travel += min(d, UNITS_PER_TURN - d)
-            last_bearing = b
-            if progress is not None:
-                progress(n_new)
+        link.send(cmd.encode())
+        n_new = _request_beams(link, port, out, beams, revolutions, duration_s, progress)
         writer.finish(beams=start_beams + n_new)
         summary = {"out": str(out), "beams_new": n_new, "beams_total": start_beams + n_new,
                    "resumed": not new_file, "torn_sidecar": str(writer.torn_sidecar) if writer.torn_sidecar else None,

@@ -183,6 +183,203 @@ def _median_step(phi_sorted: np.ndarray, full: bool) -> float:
 _MOTION_ROUNDS = 16
 
 
+class _BeamLookup:
+    """The beams of a scan sorted by bearing in the image frame, asked about pixels (`cartesian_image`).
+
+    Parameters
+    ----------
+    beams : Beams
+    db : (K, B) float32
+        ``beams.db``.
+    phi : (K,) float64
+        Beam directions in the image frame, rad in [0, 2π).
+    order : (K,) int
+        Beam indices in the order of ``phi`` (stable).
+    origin : (K, 2) float64
+        Beam origins in the image frame, m.
+    P : (Q, 2) float64
+        Pixel centres in the image frame, m.
+    full : bool
+        A full turn (bearings wrap around) rather than a sector.
+    static : bool
+        Every beam starts at the frame's origin (no pose series).
+    """
+
+    def __init__(self, beams: Beams, db: np.ndarray, phi: np.ndarray, order: np.ndarray, origin: np.ndarray,
+                 P: np.ndarray, *, full: bool, static: bool):
+        self.beams, self.db, self.phi, self.order, self.origin, self.P = beams, db, phi, order, origin, P
+        self.full, self.static = full, static
+        self.phs = phi[order]
+        self.n = self.phs.size
+        self.rho0 = np.hypot(P[:, 0], P[:, 1])
+        self.alpha0 = np.mod(np.arctan2(P[:, 1], P[:, 0]), TWO_PI)
+
+    def neighbour(self, js: np.ndarray, dj: int) -> np.ndarray:
+        """Sorted index ``js + dj``: wrapped around a full turn, clipped to the ends of a sector."""
+        return (js + dj) % self.n if self.full else np.clip(js + dj, 0, self.n - 1)
+
+    def nearest_sorted(self, alpha: np.ndarray) -> np.ndarray:
+        """Sorted index of the beam whose bearing is nearest to each of the angles ``alpha`` (rad)."""
+        phs, n = self.phs, self.n
+        j = np.searchsorted(phs, alpha)
+        if self.full:
+            a, b = (j - 1) % n, j % n
+        else:
+            a, b = np.clip(j - 1, 0, n - 1), np.clip(j, 0, n - 1)
+        da = np.abs(_wrap(alpha - phs[a]))
+        db_ = np.abs(_wrap(alpha - phs[b]))
+        return np.where(da <= db_, a, b)
+
+    def offset_and_range(self, k_sorted: np.ndarray):
+        """For each pixel and the beam of sorted index ``k_sorted`` (Q,): the beam's index (Q,), the
+        pixel's range from the beam's origin (Q,) m, and its angle off the beam's axis (Q,) rad."""
+        kb = self.order[k_sorted]
+        if self.static:  # every beam starts at the origin: one range and bearing per pixel
+            return kb, self.rho0, _wrap(self.alpha0 - self.phi[kb])
+        d = self.P - self.origin[kb]
+        return kb, np.hypot(d[:, 0], d[:, 1]), _wrap(np.arctan2(d[:, 1], d[:, 0]) - self.phi[kb])
+
+    def sample(self, kb: np.ndarray, rho: np.ndarray):
+        """dB (Q,) of beam ``kb`` at range ``rho`` (m; NaN beyond its last bin), and whether it has that bin."""
+        beams = self.beams
+        b = np.floor(rho / beams.bin_length_m[kb]).astype(np.int64)
+        ok = b < beams.n_bins[kb]
+        return np.where(ok, self.db[kb, np.where(ok, b, 0)], np.nan), ok
+
+    def nearest_beams(self) -> np.ndarray:
+        """(Q,) sorted index of each pixel's nearest beam by bearing; with motion, the fixed point of
+        the search from the origin of the beam found last (module doc)."""
+        js = self.nearest_sorted(self.alpha0)
+        if self.static:
+            return js
+        # fixed point: the beam nearest to the pixel's bearing as seen from the origin of the
+        # beam found last (the origins move: one correction is not enough when the vehicle
+        # moves far in a turn); stops when no pixel changes its beam, at most _MOTION_ROUNDS
+        # (only the pixels whose beam changed in the last round are looked at again: the others
+        # would give the same answer)
+        active = np.arange(self.P.shape[0])
+        for _ in range(_MOTION_ROUNDS):
+            kb = self.order[js[active]]
+            d = self.P[active] - self.origin[kb]
+            new = self.nearest_sorted(np.mod(np.arctan2(d[:, 1], d[:, 0]), TWO_PI))
+            changed = new != js[active]
+            if not changed.any():
+                break
+            active = active[changed]
+            js[active] = new[changed]
+        return js
+
+
+def _fill_nearest(look: _BeamLookup, js: np.ndarray, max_off: float) -> np.ndarray:
+    """Per pixel (Q,) the dB of the beam with the smallest angle off its axis (the nearest beam
+    ``js`` or, with motion, one of its two neighbours); NaN further than ``max_off`` (rad)."""
+    best_kb, best_rho, best_d = look.offset_and_range(js)
+    for dj in (() if look.static else (-1, 1)):  # the neighbours may be nearer from their own origins
+        kb, rho, delta = look.offset_and_range(look.neighbour(js, dj))
+        better = np.abs(delta) < np.abs(best_d)
+        best_kb = np.where(better, kb, best_kb)
+        best_rho = np.where(better, rho, best_rho)
+        best_d = np.where(better, delta, best_d)
+    val, ok = look.sample(best_kb, best_rho)
+    return np.where(ok & (np.abs(best_d) <= max_off), val, np.nan)
+
+
+def _fill_window(look: _BeamLookup, js: np.ndarray, w: float, step: float) -> np.ndarray:
+    """Per pixel (Q,) the triangular-weighted mean dB of the beams less than ``w/2`` (rad) off their
+    axis, searched within ``w/2`` of the nearest beam ``js`` (``step``: beam spacing, rad); NaN if none."""
+    full, n = look.full, look.n
+    Q = look.P.shape[0]
+    half = 0.5 * w
+    kmax = int(math.ceil(half / max(step, 1e-9))) + 1
+    acc = np.zeros(Q)
+    wsum = np.zeros(Q)
+    seen = np.full((Q,), -1, dtype=np.int64)
+    for dj in range(-kmax, kmax + 1):
+        cand = (js + dj) % n if full else js + dj
+        valid = (cand >= 0) & (cand < n) if not full else np.ones(Q, bool)
+        if not full and not valid.any():
+            continue
+        cand = np.clip(cand, 0, n - 1)
+        valid &= ~((not full) & (cand == seen))  # a clipped index must not count twice
+        seen = np.where(valid, cand, seen)
+        kb, rho, delta = look.offset_and_range(cand)
+        wt = np.where(valid, np.clip(1.0 - np.abs(delta) / half, 0.0, None), 0.0)
+        val, ok = look.sample(kb, rho)
+        wt = np.where(ok, wt, 0.0)
+        acc += wt * np.where(ok, val, 0.0)
+        wsum += wt
+    return np.where(wsum > 0, acc / np.where(wsum > 0, wsum, 1.0), np.nan)
+
+
+def _check_image_settings(beams: Beams, fill: str, resolution_m: float | None) -> float:
+    """The pixel size, m (default: the median bin length), once the beams and ``fill`` are checked."""
+    if len(beams) == 0:
+        raise ImageError("no beams to build an image from")
+    if fill not in ("nearest", "window"):
+        raise ImageError(f"fill must be 'nearest' or 'window', got {fill!r}")
+    res = float(np.median(beams.bin_length_m)) if resolution_m is None else float(resolution_m)
+    if not (math.isfinite(res) and res > 0):
+        raise ImageError(f"resolution_m must be positive, got {resolution_m}")
+    return res
+
+
+def _angular_reach(beams: Beams, phs: np.ndarray, fill: str, window_rad: float | None):
+    """The angular figures of a scan: whether it is a full turn, the beam spacing, the window and
+    how far off a beam a pixel may be.
+
+    Parameters
+    ----------
+    phs : (K,) float64
+        Beam directions in the image frame, sorted, rad in [0, 2π).
+
+    Returns
+    -------
+    full : bool
+    step : float
+        Median beam spacing, rad.
+    w : float or None
+        Width of the angular window (``fill="window"``), rad.
+    max_off : float
+        Largest angle off a beam's axis that a pixel takes a value from, rad.
+    """
+    span = float(np.ptp(np.unwrap(beams.head_angle_rad))) if len(beams) > 1 else 0.0
+    full = span >= TWO_PI * (1 - 1.5 / max(len(beams), 1))
+    step = _median_step(phs, full)
+    max_off = 0.75 * step
+    w = None
+    if fill == "window":
+        w = 3.0 * step if window_rad is None else float(window_rad)
+        if not (math.isfinite(w) and w > 0):
+            raise ImageError(f"window_rad must be positive, got {window_rad}")
+        max_off = max(max_off, 0.5 * w)
+    return full, step, w, max_off
+
+
+def _pixel_grid(n_side: int, res: float, full: bool, phs: np.ndarray, origin: np.ndarray, r_img: float,
+                max_off: float):
+    """The pixel centres of the image: a (2 n_side + 1)² square of pitch ``res`` (m), cut to a
+    sector's wedge when the scan is not a full turn.
+
+    Returns
+    -------
+    xs : (H,) float64
+        Row coordinates, m, from +r down.
+    ys : (W,) float64
+        Column coordinates, m, from −r up.
+    P : (H·W, 2) float64
+        Pixel centres ``(x, y)``, m, row by row.
+    """
+    coords = (np.arange(2 * n_side + 1) - n_side) * res
+    xs, ys = coords[::-1], coords        # rows: x from +r down to −r; cols: y from −r to +r
+    if not full:  # a sector: only the pixels of its wedge's bounding box
+        x_lo, x_hi, y_lo, y_hi = _sector_box(phs, origin, r_img, max_off)
+        xs = xs[(xs >= x_lo - res) & (xs <= x_hi + res)]
+        ys = ys[(ys >= y_lo - res) & (ys <= y_hi + res)]
+    P = np.empty((xs.size, ys.size, 2))
+    P[..., 0], P[..., 1] = xs[:, None], ys[None, :]
+    return xs, ys, P.reshape(-1, 2)
+
+
 def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: str = "nearest",
                     window_rad: float | None = None, max_range_m: float | None = None, poses=None,
                     x_vehicle_sonar=(0.0, 0.0, 0.0), centre_time_s: float | None = None,
@@ -213,13 +410,7 @@ def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: st
     -------
     AcousticImage
     """
-    if len(beams) == 0:
-        raise ImageError("no beams to build an image from")
-    if fill not in ("nearest", "window"):
-        raise ImageError(f"fill must be 'nearest' or 'window', got {fill!r}")
-    res = float(np.median(beams.bin_length_m)) if resolution_m is None else float(resolution_m)
-    if not (math.isfinite(res) and res > 0):
-        raise ImageError(f"resolution_m must be positive, got {resolution_m}")
+    res = _check_image_settings(beams, fill, resolution_m)
     db = beams.db
     x_ck, x_wc, t_c = beam_poses_in_frame(beams, poses, x_vehicle_sonar=x_vehicle_sonar, centre_time_s=centre_time_s)
     phi = np.mod(x_ck[:, 2] + beams.bearing_rad, TWO_PI)
@@ -232,102 +423,11 @@ def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: st
                          "--resolution-m or a smaller --max-range-m")
     order = np.argsort(phi, kind="stable")
     phs = phi[order]
-    span = float(np.ptp(np.unwrap(beams.head_angle_rad))) if len(beams) > 1 else 0.0
-    full = span >= TWO_PI * (1 - 1.5 / max(len(beams), 1))
-    step = _median_step(phs, full)
-    max_off = 0.75 * step
-    if fill == "window":
-        w = 3.0 * step if window_rad is None else float(window_rad)
-        if not (math.isfinite(w) and w > 0):
-            raise ImageError(f"window_rad must be positive, got {window_rad}")
-        max_off = max(max_off, 0.5 * w)
-    coords = (np.arange(2 * n_side + 1) - n_side) * res
-    xs, ys = coords[::-1], coords        # rows: x from +r down to −r; cols: y from −r to +r
-    if not full:  # a sector: only the pixels of its wedge's bounding box
-        x_lo, x_hi, y_lo, y_hi = _sector_box(phs, origin, r_img, max_off)
-        xs = xs[(xs >= x_lo - res) & (xs <= x_hi + res)]
-        ys = ys[(ys >= y_lo - res) & (ys <= y_hi + res)]
-    P = np.empty((xs.size, ys.size, 2))
-    P[..., 0], P[..., 1] = xs[:, None], ys[None, :]
-    P = P.reshape(-1, 2)
-    n = phs.size
-
-    def nearest_sorted(alpha):
-        j = np.searchsorted(phs, alpha)
-        if full:
-            a, b = (j - 1) % n, j % n
-        else:
-            a, b = np.clip(j - 1, 0, n - 1), np.clip(j, 0, n - 1)
-        da = np.abs(_wrap(alpha - phs[a]))
-        db_ = np.abs(_wrap(alpha - phs[b]))
-        return np.where(da <= db_, a, b)
-
-    static = poses is None
-    rho0 = np.hypot(P[:, 0], P[:, 1])
-    alpha0 = np.mod(np.arctan2(P[:, 1], P[:, 0]), TWO_PI)
-
-    def offset_and_range(k_sorted):
-        kb = order[k_sorted]
-        if static:  # every beam starts at the origin: one range and bearing per pixel
-            return kb, rho0, _wrap(alpha0 - phi[kb])
-        d = P - origin[kb]
-        return kb, np.hypot(d[:, 0], d[:, 1]), _wrap(np.arctan2(d[:, 1], d[:, 0]) - phi[kb])
-
-    js = nearest_sorted(alpha0)
-    if not static:
-        # fixed point: the beam nearest to the pixel's bearing as seen from the origin of the
-        # beam found last (the origins move: one correction is not enough when the vehicle
-        # moves far in a turn); stops when no pixel changes its beam, at most _MOTION_ROUNDS
-        # (only the pixels whose beam changed in the last round are looked at again: the others
-        # would give the same answer)
-        active = np.arange(P.shape[0])
-        for _ in range(_MOTION_ROUNDS):
-            kb = order[js[active]]
-            d = P[active] - origin[kb]
-            new = nearest_sorted(np.mod(np.arctan2(d[:, 1], d[:, 0]), TWO_PI))
-            changed = new != js[active]
-            if not changed.any():
-                break
-            active = active[changed]
-            js[active] = new[changed]
-
-    def sample(kb, rho):
-        b = np.floor(rho / beams.bin_length_m[kb]).astype(np.int64)
-        ok = b < beams.n_bins[kb]
-        return np.where(ok, db[kb, np.where(ok, b, 0)], np.nan), ok
-
-    if fill == "nearest":
-        best_kb, best_rho, best_d = offset_and_range(js)
-        for dj in (() if static else (-1, 1)):  # the neighbours may be nearer from their own origins
-            cand = (js + dj) % n if full else np.clip(js + dj, 0, n - 1)
-            kb, rho, delta = offset_and_range(cand)
-            better = np.abs(delta) < np.abs(best_d)
-            best_kb = np.where(better, kb, best_kb)
-            best_rho = np.where(better, rho, best_rho)
-            best_d = np.where(better, delta, best_d)
-        val, ok = sample(best_kb, best_rho)
-        val = np.where(ok & (np.abs(best_d) <= max_off), val, np.nan)
-    else:
-        half = 0.5 * w
-        kmax = int(math.ceil(half / max(step, 1e-9))) + 1
-        acc = np.zeros(P.shape[0])
-        wsum = np.zeros(P.shape[0])
-        seen = np.full((P.shape[0],), -1, dtype=np.int64)
-        for dj in range(-kmax, kmax + 1):
-            cand = (js + dj) % n if full else js + dj
-            valid = (cand >= 0) & (cand < n) if not full else np.ones(P.shape[0], bool)
-            if not full and not valid.any():
-                continue
-            cand = np.clip(cand, 0, n - 1)
-            valid &= ~((not full) & (cand == seen))  # a clipped index must not count twice
-            seen = np.where(valid, cand, seen)
-            kb, rho, delta = offset_and_range(cand)
-            wt = np.where(valid, np.clip(1.0 - np.abs(delta) / half, 0.0, None), 0.0)
-            val, ok = sample(kb, rho)
-            wt = np.where(ok, wt, 0.0)
-            acc += wt * np.where(ok, val, 0.0)
-            wsum += wt
-        val = np.where(wsum > 0, acc / np.where(wsum > 0, wsum, 1.0), np.nan)
+    full, step, w, max_off = _angular_reach(beams, phs, fill, window_rad)
+    xs, ys, P = _pixel_grid(n_side, res, full, phs, origin, r_img, max_off)
+    look = _BeamLookup(beams, db, phi, order, origin, P, full=full, static=poses is None)
+    js = look.nearest_beams()
+    val = _fill_nearest(look, js, max_off) if fill == "nearest" else _fill_window(look, js, w, step)
     img = val.reshape(xs.size, ys.size).astype(np.float32)
     return AcousticImage(image_db=img, resolution_m=res, x_max_m=float(xs[0]), y_min_m=float(ys[0]),
                          x_world_frame=np.asarray(x_wc, dtype=np.float64), time_s=t_c)

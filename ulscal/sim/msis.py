@@ -329,15 +329,19 @@ _SCENE_KEYS = {"schema", "name", "description", "source", "notes", "water_depth_
 _VEHICLE_KEYS = {"start_xy_m", "start_heading_deg", "sonar_depth_m", "x_vehicle_sonar", "speed_m_s", "lawnmower"}
 
 
-def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
-    """Build an `MsisScene` from a parsed ``ulscal.msis_scene/1`` document (schema: jig_models/README.md).
+def _parse_water(doc: _Doc, d: dict) -> tuple[str, float, float, float, float]:
+    """The top level of a scene document: its keys, schema, name, depth and water.
 
-    Raises
-    ------
-    SceneFormatError
-        Naming ``source`` and the offending key (``walls[2].path_m[3]``, ``vehicle.sonar_depth_m``, …).
+    Returns
+    -------
+    name : str
+    water_depth_m : float
+        Depth of the seabed, m (> 0).
+    temperature_c, salinity_psu : float
+        The water (°C, PSU).
+    seabed_reflectivity_db : float
+        Offset of the seabed backscatter, dB.
     """
-    doc = _Doc(source)
     doc.keys(d, "(top level)", _SCENE_KEYS)
     if d.get("schema") != SCENE_SCHEMA:
         doc.fail("schema", f"expected {SCENE_SCHEMA!r}, got {d.get('schema')!r}")
@@ -350,123 +354,243 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
     temp = doc.num(water.get("temperature_c", 15.0), "water.temperature_c", lo=-2.0, hi=40.0)
     sal = doc.num(water.get("salinity_psu", 0.0), "water.salinity_psu", lo=0.0, hi=41.0)
     seabed_db = doc.num(d.get("seabed_reflectivity_db", 0.0), "seabed_reflectivity_db")
+    return name, depth, temp, sal, seabed_db
 
+
+def _path_points(doc: _Doc, path, key: str, wname: str, sag: float, arcs: list) -> tuple[list, list]:
+    """The points of a wall's ``path_m``: ``[x, y]`` items and sampled ``{"arc": …}`` items.
+
+    Parameters
+    ----------
+    path : list
+        The ``path_m`` item of the wall ``key`` (already checked to be a list of ≥ 2 items).
+    sag : float
+        Largest sagitta of an arc's chords, m.
+    arcs : list of dict
+        Truth of the scene's arcs; each arc of the path is appended.
+
+    Returns
+    -------
+    pts : list of (2,) float64
+        Points, world frame, m (an arc that starts at the previous point does not repeat it).
+    interior : list of bool
+        Per point: True for the samples inside an arc (no corner there).
+    """
+    pts, interior = [], []
+    for ip, item in enumerate(path):
+        ikey = f"{key}.path_m[{ip}]"
+        if isinstance(item, dict):
+            doc.keys(item, ikey, {"arc"})
+            ap, info = _arc_points(doc, item["arc"], f"{ikey}.arc", sag)
+            arcs.append({"wall": wname, "kind": "arc", **info})
+            flags = [False] + [True] * (len(ap) - 2) + [False]
+            if pts and np.allclose(pts[-1], ap[0], atol=1e-9, rtol=0):
+                ap, flags = ap[1:], flags[1:]
+            pts.extend(ap)
+            interior.extend(flags)
+        else:
+            pts.append(doc.xy(item, ikey))
+            interior.append(False)
+    return pts, interior
+
+
+def _wall_outline(doc: _Doc, w: dict, key: str, wname: str, arcs: list) -> tuple[np.ndarray, list, bool]:
+    """A wall's vertices: a ``circle`` or a ``path_m`` polyline (with arcs), and whether it is closed.
+
+    Returns
+    -------
+    P : (V, 2) float64
+        Vertices, world frame, m (a closed wall does not repeat its first vertex).
+    interior : list of bool
+        (V,) True for the samples inside an arc or a circle.
+    closed : bool
+    """
+    sag = doc.num(w.get("max_sagitta_m", 0.001), f"{key}.max_sagitta_m", lo=0.0, lo_open=True)
+    if ("circle" in w) == ("path_m" in w):
+        doc.fail(key, "give exactly one of path_m (a polyline, with optional arcs) or circle")
+    if "circle" in w:
+        cp, info = _arc_points(doc, w["circle"], f"{key}.circle", sag, full_circle=True)
+        pts, interior = list(cp), [True] * len(cp)
+        closed = True
+        if "closed" in w and w["closed"] is not True:
+            doc.fail(f"{key}.closed", "a circle is closed")
+        arcs.append({"wall": wname, "kind": "circle", **info})
+    else:
+        path = w["path_m"]
+        if not isinstance(path, list) or len(path) < 2:
+            doc.fail(f"{key}.path_m", "expected a list of at least two items ([x, y] points or {\"arc\": ...})")
+        pts, interior = _path_points(doc, path, key, wname, sag, arcs)
+        closed = w.get("closed", False)
+        if not isinstance(closed, bool):
+            doc.fail(f"{key}.closed", f"expected true or false, got {closed!r}")
+        if closed and len(pts) > 2 and np.allclose(pts[0], pts[-1], atol=1e-9, rtol=0):
+            pts, interior = pts[:-1], interior[:-1]
+    P = np.asarray(pts, dtype=np.float64)
+    if len(P) < (3 if closed else 2):
+        need = 3 if closed else 2
+        doc.fail(f"{key}.path_m", f"a {'closed' if closed else 'open'} wall needs at least {need} points")
+    return P, interior, closed
+
+
+def _water_side(doc: _Doc, w: dict, key: str, P: np.ndarray, closed: bool) -> tuple[bool, bool]:
+    """Which side of a wall is water: closed walls by orientation (container: water inside; solid:
+    outside), open walls by their ``water_side``.
+
+    Parameters
+    ----------
+    P : (V, 2) float64
+        The wall's vertices, world frame, m.
+
+    Returns
+    -------
+    solid : bool
+    water_right : bool
+        True if the water is on the right (starboard) of the path, seen from above.
+    """
+    if closed:
+        solid = w.get("solid", False)
+        if not isinstance(solid, bool):
+            doc.fail(f"{key}.solid", f"expected true or false, got {solid!r}")
+        if "water_side" in w:
+            doc.fail(f"{key}.water_side", "only for open walls (closed walls use solid: true/false)")
+        area2 = float(np.sum(P[:, 0] * np.roll(P[:, 1], -1) - np.roll(P[:, 0], -1) * P[:, 1]))
+        # area2 > 0: clockwise seen from above (x north, y east), the inside is on the right
+        inside_right = area2 > 0
+        return solid, inside_right != solid
+    if "solid" in w:
+        doc.fail(f"{key}.solid", "only for closed walls (open walls use water_side)")
+    side = doc.get(w, "water_side", key)
+    if side not in ("left", "right"):
+        doc.fail(f"{key}.water_side",
+                 f"expected 'left' or 'right' (seen from above, facing along the path), got {side!r}")
+    return False, side == "right"
+
+
+def _wall_corners(P: np.ndarray, interior: list, closed: bool, water_right: bool, wname: str) -> list[Corner]:
+    """The corners of one wall: its vertices (not the samples inside an arc) where the angle
+    between the two walls is at most `CORNER_MAX_ANGLE_DEG`.
+
+    Parameters
+    ----------
+    P : (V, 2) float64
+        Vertices, world frame, m.
+    interior : list of bool
+        (V,) True for the samples inside an arc.
+    """
+    corners = []
+    n = len(P)
+    idx = range(n) if closed else range(1, n - 1)
+    for v in idx:
+        if interior[v]:
+            continue
+        prev, nxt = P[(v - 1) % n], P[(v + 1) % n]
+        a1, a2 = prev - P[v], nxt - P[v]
+        d1, d2 = a1 / np.hypot(*a1), a2 / np.hypot(*a2)
+        ang = math.degrees(math.acos(float(np.clip(d1 @ d2, -1.0, 1.0))))
+        if ang > CORNER_MAX_ANGLE_DEG:
+            continue
+        e_in, e_out = P[v] - prev, nxt - P[v]
+        turn_right = (e_in[0] * e_out[1] - e_in[1] * e_out[0]) > 0
+        concave = turn_right == water_right
+        corners.append(Corner(tuple(P[v].tolist()), ang, ang if concave else 360.0 - ang,
+                              "concave" if concave else "convex", tuple(d1.tolist()), tuple(d2.tolist()), wname))
+    return corners
+
+
+#: The per-segment columns of `_parse_walls` (lists, one item a segment), in `MsisScene`'s order.
+_SEG_COLUMNS = ("p0", "p1", "z_top", "z_bottom", "reflectivity", "diffuse", "wall", "n_water")
+
+
+def _parse_wall(doc: _Doc, w: dict, iw: int, depth: float, segs: dict, arcs: list) -> tuple[dict, list[Corner]]:
+    """One item of ``walls``: its outline, water side, depth range and material.
+
+    Parameters
+    ----------
+    iw : int
+        Index of the wall in ``walls``.
+    depth : float
+        Water depth, m.
+    segs : dict of list
+        The scene's segment columns (`_SEG_COLUMNS`); the wall's segments are appended.
+    arcs : list of dict
+        Truth of the scene's arcs; the wall's arcs are appended.
+
+    Returns
+    -------
+    wall : dict
+        The wall's truth (`MsisScene.walls`).
+    corners : list of Corner
+    """
+    key = f"walls[{iw}]"
+    doc.keys(w, key, _WALL_KEYS)
+    wname = w.get("name", f"wall{iw}")
+    if not isinstance(wname, str):
+        doc.fail(f"{key}.name", "expected a string")
+    P, interior, closed = _wall_outline(doc, w, key, wname, arcs)
+    Q = np.roll(P, -1, axis=0) if closed else P[1:]
+    Pa = P if closed else P[:-1]
+    seg_len = np.hypot(*(Q - Pa).T)
+    if np.any(seg_len < 1e-6):
+        k = int(np.argmax(seg_len < 1e-6))
+        doc.fail(f"{key}.path_m", f"points {k} and {(k + 1) % len(P)} coincide (zero-length wall)")
+    solid, water_right = _water_side(doc, w, key, P, closed)
+    z_top = doc.num(w.get("z_top_m", 0.0), f"{key}.z_top_m")
+    z_bot = doc.num(w.get("z_bottom_m", depth), f"{key}.z_bottom_m")
+    if not z_bot > z_top or z_bot <= 0.0 or z_top >= depth:
+        doc.fail(f"{key}.z_bottom_m", f"the wall must span some water: z_top_m={z_top} < z_bottom_m={z_bot}, "
+                                      f"with z_bottom_m > 0 and z_top_m < water_depth_m={depth}")
+    rdb = doc.num(w.get("reflectivity_db", 0.0), f"{key}.reflectivity_db")
+    ddb = math.nan if w.get("diffuse_db") is None else doc.num(w["diffuse_db"], f"{key}.diffuse_db", hi=0.0)
+    dseg = (Q - Pa) / seg_len[:, None]
+    right = np.stack([-dseg[:, 1], dseg[:, 0]], axis=1)  # starboard of the direction, seen from above
+    s0 = len(segs["p0"])
+    n_s = len(Pa)
+    segs["p0"].extend(Pa)
+    segs["p1"].extend(Q)
+    segs["n_water"].extend(right if water_right else -right)
+    for col, v in (("z_top", z_top), ("z_bottom", z_bot), ("reflectivity", rdb), ("diffuse", ddb), ("wall", iw)):
+        segs[col] += [v] * n_s
+    wall = {"name": wname, "closed": bool(closed), "solid": bool(solid),
+            "water_side": "right" if water_right else "left", "z_top_m": z_top, "z_bottom_m": z_bot,
+            "reflectivity_db": rdb, "diffuse_db": None if math.isnan(ddb) else ddb,
+            "segments": (s0, s0 + n_s), "n_vertices": int(len(P))}
+    return wall, _wall_corners(P, interior, closed, water_right, wname)
+
+
+def _parse_walls(doc: _Doc, d: dict, depth: float) -> tuple[dict, list, list, list]:
+    """The ``walls`` of a scene document.
+
+    Returns
+    -------
+    segs : dict of list
+        Per segment (`_SEG_COLUMNS`): end points ``p0``, ``p1`` ((2,) m), ``z_top``, ``z_bottom`` (m),
+        ``reflectivity``, ``diffuse`` (dB; NaN: the echo model's), ``wall`` (index), ``n_water`` ((2,)
+        unit normal into the water).
+    walls : list of dict
+    arcs : list of dict
+    corners : list of Corner
+    """
     walls_in = doc.get(d, "walls", "")
     if not isinstance(walls_in, list) or not walls_in:
         doc.fail("walls", "expected a non-empty list of walls")
-    p0s, p1s, zt, zb, refl, diff, owner, nw = [], [], [], [], [], [], [], []
+    segs = {col: [] for col in _SEG_COLUMNS}
     walls, arcs, corners = [], [], []
     for iw, w in enumerate(walls_in):
-        key = f"walls[{iw}]"
-        doc.keys(w, key, _WALL_KEYS)
-        wname = w.get("name", f"wall{iw}")
-        if not isinstance(wname, str):
-            doc.fail(f"{key}.name", "expected a string")
-        sag = doc.num(w.get("max_sagitta_m", 0.001), f"{key}.max_sagitta_m", lo=0.0, lo_open=True)
-        pts, interior = [], []
-        if ("circle" in w) == ("path_m" in w):
-            doc.fail(key, "give exactly one of path_m (a polyline, with optional arcs) or circle")
-        if "circle" in w:
-            cp, info = _arc_points(doc, w["circle"], f"{key}.circle", sag, full_circle=True)
-            pts, interior = list(cp), [True] * len(cp)
-            closed = True
-            if "closed" in w and w["closed"] is not True:
-                doc.fail(f"{key}.closed", "a circle is closed")
-            arcs.append({"wall": wname, "kind": "circle", **info})
-        else:
-            path = w["path_m"]
-            if not isinstance(path, list) or len(path) < 2:
-                doc.fail(f"{key}.path_m", "expected a list of at least two items ([x, y] points or {\"arc\": ...})")
-            for ip, item in enumerate(path):
-                ikey = f"{key}.path_m[{ip}]"
-                if isinstance(item, dict):
-                    doc.keys(item, ikey, {"arc"})
-                    ap, info = _arc_points(doc, item["arc"], f"{ikey}.arc", sag)
-                    arcs.append({"wall": wname, "kind": "arc", **info})
-                    flags = [False] + [True] * (len(ap) - 2) + [False]
-                    if pts and np.allclose(pts[-1], ap[0], atol=1e-9, rtol=0):
-                        ap, flags = ap[1:], flags[1:]
-                    pts.extend(ap)
-                    interior.extend(flags)
-                else:
-                    pts.append(doc.xy(item, ikey))
-                    interior.append(False)
-            closed = w.get("closed", False)
-            if not isinstance(closed, bool):
-                doc.fail(f"{key}.closed", f"expected true or false, got {closed!r}")
-            if closed and len(pts) > 2 and np.allclose(pts[0], pts[-1], atol=1e-9, rtol=0):
-                pts, interior = pts[:-1], interior[:-1]
-        P = np.asarray(pts, dtype=np.float64)
-        if len(P) < (3 if closed else 2):
-            need = 3 if closed else 2
-            doc.fail(f"{key}.path_m", f"a {'closed' if closed else 'open'} wall needs at least {need} points")
-        Q = np.roll(P, -1, axis=0) if closed else P[1:]
-        Pa = P if closed else P[:-1]
-        seg_len = np.hypot(*(Q - Pa).T)
-        if np.any(seg_len < 1e-6):
-            k = int(np.argmax(seg_len < 1e-6))
-            doc.fail(f"{key}.path_m", f"points {k} and {(k + 1) % len(P)} coincide (zero-length wall)")
-        # which side is water: closed walls by orientation (container: water inside; solid: outside)
-        if closed:
-            solid = w.get("solid", False)
-            if not isinstance(solid, bool):
-                doc.fail(f"{key}.solid", f"expected true or false, got {solid!r}")
-            if "water_side" in w:
-                doc.fail(f"{key}.water_side", "only for open walls (closed walls use solid: true/false)")
-            area2 = float(np.sum(P[:, 0] * np.roll(P[:, 1], -1) - np.roll(P[:, 0], -1) * P[:, 1]))
-            # area2 > 0: clockwise seen from above (x north, y east), the inside is on the right
-            inside_right = area2 > 0
-            water_right = inside_right != solid
-        else:
-            solid = False
-            if "solid" in w:
-                doc.fail(f"{key}.solid", "only for closed walls (open walls use water_side)")
-            side = doc.get(w, "water_side", key)
-            if side not in ("left", "right"):
-                doc.fail(f"{key}.water_side",
-                         f"expected 'left' or 'right' (seen from above, facing along the path), got {side!r}")
-            water_right = side == "right"
-        z_top = doc.num(w.get("z_top_m", 0.0), f"{key}.z_top_m")
-        z_bot = doc.num(w.get("z_bottom_m", depth), f"{key}.z_bottom_m")
-        if not z_bot > z_top or z_bot <= 0.0 or z_top >= depth:
-            doc.fail(f"{key}.z_bottom_m", f"the wall must span some water: z_top_m={z_top} < z_bottom_m={z_bot}, "
-                                          f"with z_bottom_m > 0 and z_top_m < water_depth_m={depth}")
-        rdb = doc.num(w.get("reflectivity_db", 0.0), f"{key}.reflectivity_db")
-        ddb = math.nan if w.get("diffuse_db") is None else doc.num(w["diffuse_db"], f"{key}.diffuse_db", hi=0.0)
-        dseg = (Q - Pa) / seg_len[:, None]
-        right = np.stack([-dseg[:, 1], dseg[:, 0]], axis=1)  # starboard of the direction, seen from above
-        s0 = len(p0s)
-        p0s.extend(Pa)
-        p1s.extend(Q)
-        nw.extend(right if water_right else -right)
-        n_s = len(Pa)
-        zt += [z_top] * n_s
-        zb += [z_bot] * n_s
-        refl += [rdb] * n_s
-        diff += [ddb] * n_s
-        owner += [iw] * n_s
-        walls.append({"name": wname, "closed": bool(closed), "solid": bool(solid),
-                      "water_side": "right" if water_right else "left", "z_top_m": z_top, "z_bottom_m": z_bot,
-                      "reflectivity_db": rdb, "diffuse_db": None if math.isnan(ddb) else ddb,
-                      "segments": (s0, s0 + n_s), "n_vertices": int(len(P))})
-        # corners at the vertices (not at the samples inside an arc)
-        n = len(P)
-        idx = range(n) if closed else range(1, n - 1)
-        for v in idx:
-            if interior[v]:
-                continue
-            prev, nxt = P[(v - 1) % n], P[(v + 1) % n]
-            a1, a2 = prev - P[v], nxt - P[v]
-            d1, d2 = a1 / np.hypot(*a1), a2 / np.hypot(*a2)
-            ang = math.degrees(math.acos(float(np.clip(d1 @ d2, -1.0, 1.0))))
-            if ang > CORNER_MAX_ANGLE_DEG:
-                continue
-            e_in, e_out = P[v] - prev, nxt - P[v]
-            turn_right = (e_in[0] * e_out[1] - e_in[1] * e_out[0]) > 0
-            concave = turn_right == water_right
-            corners.append(Corner(tuple(P[v].tolist()), ang, ang if concave else 360.0 - ang,
-                                  "concave" if concave else "convex", tuple(d1.tolist()), tuple(d2.tolist()), wname))
+        wall, wall_corners = _parse_wall(doc, w, iw, depth, segs, arcs)
+        walls.append(wall)
+        corners.extend(wall_corners)
+    return segs, walls, arcs, corners
 
+
+def _parse_targets(doc: _Doc, d: dict, depth: float) -> tuple[list, list, list, list, list, list]:
+    """The ``targets`` of a scene document (vertical cylinders).
+
+    Returns
+    -------
+    xy, radius, z_top, z_bottom, strength_db, names : list
+        Per target: centre ((2,) m), radius (m), depth range (m), echo level at
+        `TARGET_REF_RANGE_M` (dB), name.
+    """
     targets = d.get("targets", [])
     if not isinstance(targets, list):
         doc.fail("targets", "expected a list")
@@ -484,7 +608,23 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
         tzb.append(b)
         tdb.append(doc.num(doc.get(t, "strength_db", key), f"{key}.strength_db"))
         tn.append(str(t.get("name", f"target{it}")))
+    return txy, tr, tzt, tzb, tdb, tn
 
+
+def _parse_vehicle(doc: _Doc, d: dict, depth: float) -> tuple[np.ndarray, float, np.ndarray, float, dict]:
+    """The ``vehicle`` of a scene document: the defaults of a simulation in the scene.
+
+    Returns
+    -------
+    start_x_world_vehicle : (3,) float64
+        Start pose ``(x_m, y_m, theta_rad)``.
+    sonar_depth_m : float
+    x_vehicle_sonar : (3,) float64
+        Mounting of the sonar ``(x_m, y_m, theta_rad)``.
+    speed_m_s : float
+    lawnmower : dict
+        ``leg_m``, ``spacing_m`` (m) and ``legs``.
+    """
     veh = doc.get(d, "vehicle", "")
     doc.keys(veh, "vehicle", _VEHICLE_KEYS)
     sxy = doc.xy(doc.get(veh, "start_xy_m", "vehicle"), "vehicle.start_xy_m")
@@ -502,6 +642,22 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
     lawn = {"leg_m": doc.num(lm.get("leg_m", 6.0), "vehicle.lawnmower.leg_m", lo=0.0, lo_open=True),
             "spacing_m": doc.num(lm.get("spacing_m", 2.0), "vehicle.lawnmower.spacing_m", lo=0.0, lo_open=True),
             "legs": int(doc.num(lm.get("legs", 3), "vehicle.lawnmower.legs", lo=1))}
+    return np.array([sxy[0], sxy[1], shd]), zs, np.array([mxy[0], mxy[1], mth]), speed, lawn
+
+
+def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
+    """Build an `MsisScene` from a parsed ``ulscal.msis_scene/1`` document (schema: jig_models/README.md).
+
+    Raises
+    ------
+    SceneFormatError
+        Naming ``source`` and the offending key (``walls[2].path_m[3]``, ``vehicle.sonar_depth_m``, …).
+    """
+    doc = _Doc(source)
+    name, depth, temp, sal, seabed_db = _parse_water(doc, d)
+    segs, walls, arcs, corners = _parse_walls(doc, d, depth)
+    txy, tr, tzt, tzb, tdb, tn = _parse_targets(doc, d, depth)
+    start, zs, xvs, speed, lawn = _parse_vehicle(doc, d, depth)
 
     def arr(x, shape):
         return np.asarray(x, dtype=np.float64).reshape(shape)
@@ -509,14 +665,15 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
     return MsisScene(
         name=name, description=str(d.get("description", "")), source=str(d.get("source", "")), path=source,
         water_depth_m=depth, temperature_c=temp, salinity_psu=sal, seabed_reflectivity_db=seabed_db,
-        seg_p0_world_m=arr(p0s, (-1, 2)), seg_p1_world_m=arr(p1s, (-1, 2)), seg_z_top_m=arr(zt, (-1,)),
-        seg_z_bottom_m=arr(zb, (-1,)), seg_reflectivity_db=arr(refl, (-1,)), seg_diffuse_db=arr(diff, (-1,)),
-        seg_wall=np.asarray(owner, dtype=np.int32), seg_n_water_world=arr(nw, (-1, 2)),
+        seg_p0_world_m=arr(segs["p0"], (-1, 2)), seg_p1_world_m=arr(segs["p1"], (-1, 2)),
+        seg_z_top_m=arr(segs["z_top"], (-1,)), seg_z_bottom_m=arr(segs["z_bottom"], (-1,)),
+        seg_reflectivity_db=arr(segs["reflectivity"], (-1,)), seg_diffuse_db=arr(segs["diffuse"], (-1,)),
+        seg_wall=np.asarray(segs["wall"], dtype=np.int32), seg_n_water_world=arr(segs["n_water"], (-1, 2)),
         walls=tuple(walls), arcs=tuple(arcs),
         tgt_xy_world_m=arr(txy, (-1, 2)), tgt_radius_m=arr(tr, (-1,)), tgt_z_top_m=arr(tzt, (-1,)),
         tgt_z_bottom_m=arr(tzb, (-1,)), tgt_strength_db=arr(tdb, (-1,)), tgt_names=tuple(tn),
-        corners=tuple(corners), start_x_world_vehicle=np.array([sxy[0], sxy[1], shd]), sonar_depth_m=zs,
-        x_vehicle_sonar=np.array([mxy[0], mxy[1], mth]), speed_m_s=speed, lawnmower=lawn)
+        corners=tuple(corners), start_x_world_vehicle=start, sonar_depth_m=zs,
+        x_vehicle_sonar=xvs, speed_m_s=speed, lawnmower=lawn)
 
 
 def list_msis_scenes() -> list[str]:
@@ -1371,102 +1528,191 @@ def boundary_profile(r_m, height_m: float, tilt_rad: float, beamwidth_v_rad: flo
     return np.where(r > h, val, 0.0)
 
 
-def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bins, echo: EchoModel,
-                   eff: MsisEffects, bursts) -> np.ndarray:
-    """Deterministic bin powers (n, N), linear (10^(dB/10)), of the echoes of n beams from sonar
-    positions o (n, 2) at world azimuths az (n,): walls, targets, multiples, surface, seabed and
-    the given aeration bursts (beam index within the n, r0, r1, power)."""
-    n = o.shape[0]
-    J, M = sub.phi.size, sub.el.size
-    D = scene.water_depth_m
-    A = az[:, None] + sub.phi[None, :]
-    dx, dy = np.cos(A), np.sin(A)
-    tan_e = np.tan(sub.el)
-    cos_e = np.cos(sub.el)
-    L_p = 0.5 * bins.c_m_s * echo.pulse_s
-    W = L_p + bins.dr_m
-    beams, r0s, r1s, ps = [], [], [], []
+class _Echoes:
+    """Echo envelopes gathered for `_deposit`: per echo its beam, slant range interval and power."""
 
-    def add(k, r0, r1, p):
-        beams.append(np.asarray(k, dtype=np.int64).ravel())
-        r0s.append(np.asarray(r0, dtype=np.float64).ravel())
-        r1s.append(np.asarray(r1, dtype=np.float64).ravel())
-        ps.append(np.asarray(p, dtype=np.float64).ravel())
+    def __init__(self):
+        self.beam, self.r0, self.r1, self.p = [], [], [], []
 
-    # --- walls: horizontal hits, then per elevation slice the nearest wall at that depth
-    t_h, cos_h = _ray_segment(o, dx, dy, scene.seg_p0_world_m, scene.seg_p1_world_m)      # (n, J, S)
-    lo, hi = scene.seg_z_range_m()
+    def add(self, k, r0, r1, p) -> None:
+        """Add echoes: beam indices ``k``, slant ranges ``r0`` to ``r1`` (m), linear powers ``p`` (any equal shapes)."""
+        self.beam.append(np.asarray(k, dtype=np.int64).ravel())
+        self.r0.append(np.asarray(r0, dtype=np.float64).ravel())
+        self.r1.append(np.asarray(r1, dtype=np.float64).ravel())
+        self.p.append(np.asarray(p, dtype=np.float64).ravel())
+
+    def add_multiples(self, k, rho0, rho1, L_p: float, p, echo: EchoModel) -> None:
+        """The double, triple, … bounces of echoes of power ``p`` over ``[rho0, rho1]`` (m): at ``q·rho``,
+        lengthened by the pulse ``L_p`` (m), ``multiple_loss_db`` weaker per extra round trip."""
+        for q in range(2, 2 + echo.n_multiples):
+            self.add(k, q * rho0, q * rho1 + L_p, p * 10.0 ** (-(q - 1) * echo.multiple_loss_db / 10.0))
+
+    def deposit(self, n_beams: int, bins: _Bins) -> np.ndarray:
+        """Bin powers (n_beams, N) of all the echoes, in the order they were added (`_deposit`)."""
+        if not self.beam:
+            return np.zeros((n_beams, bins.n))
+        return _deposit(n_beams, bins, np.concatenate(self.beam), np.concatenate(self.r0), np.concatenate(self.r1),
+                        np.concatenate(self.p))
+
+
+def _within_depth(t, zs: float, tan_e, lo, hi) -> np.ndarray:
+    """Per elevation slice, the horizontal distances ``t`` (n, J, K) of the hits on the K objects
+    that span the depth the slice reaches there (``lo``..``hi`` (K,), m; slices ``tan_e`` (M,), sonar
+    at depth ``zs``), inf elsewhere: (n, J, M, K)."""
     with np.errstate(invalid="ignore"):  # inf · tan(0) for rays that hit nothing
-        z = zs + t_h[:, :, None, :] * tan_e[None, None, :, None]                            # (n, J, M, S)
-        tw_all = np.where((z >= lo) & (z <= hi), t_h[:, :, None, :], np.inf)
-    del z
+        z = zs + t[:, :, None, :] * tan_e[None, None, :, None]
+        return np.where((z >= lo) & (z <= hi), t[:, :, None, :], np.inf)
+
+
+def _wall_hits(scene: MsisScene, o, dx, dy, zs: float, tan_e):
+    """Nearest wall along every sub-ray: horizontal hits, then per elevation slice the nearest
+    wall that spans the depth the slice reaches there.
+
+    Parameters
+    ----------
+    o : (n, 2) float
+        Sonar positions, world frame, m.
+    dx, dy : (n, J) float
+        Horizontal directions of the sub-rays.
+    tan_e : (M,) float
+        Tangent of the slice elevations.
+
+    Returns
+    -------
+    t_h, cos_h : (n, J, S) float64
+        Horizontal distance to every segment (inf: no hit), m, and |cos| of the horizontal incidence.
+    s_idx : (n, J, M) int64
+        Segment of the nearest wall per slice.
+    t_wall : (n, J, M) float64
+        Its horizontal distance, m (inf: none).
+    """
+    t_h, cos_h = _ray_segment(o, dx, dy, scene.seg_p0_world_m, scene.seg_p1_world_m)      # (n, J, S)
+    tw_all = _within_depth(t_h, zs, tan_e, *scene.seg_z_range_m())                           # (n, J, M, S)
     s_idx = np.argmin(tw_all, axis=-1)                                                      # (n, J, M)
     t_wall = np.take_along_axis(tw_all, s_idx[..., None], axis=-1)[..., 0]
-    del tw_all
-    # --- targets: occluders per slice, echoes per horizontal sub-ray
-    if scene.n_targets:
-        t_c = _ray_circle(o, dx, dy, scene.tgt_xy_world_m, scene.tgt_radius_m)              # (n, J, T)
-        tlo, thi = scene.tgt_z_range_m()
-        with np.errstate(invalid="ignore"):
-            zt = zs + t_c[:, :, None, :] * tan_e[None, None, :, None]
-            t_occ = np.where((zt >= tlo) & (zt <= thi), t_c[:, :, None, :], np.inf).min(axis=-1)  # (n, J, M)
-    else:
-        t_c = np.full((n, J, 0), np.inf)
-        t_occ = np.full((n, J, M), np.inf)
-    t_first = np.minimum(t_wall, t_occ)
-    wall_first = np.isfinite(t_wall) & (t_wall < t_occ)
+    return t_h, cos_h, s_idx, t_wall
 
+
+def _target_occluders(scene: MsisScene, o, dx, dy, zs: float, tan_e, M: int):
+    """Targets along every sub-ray: entry distances, and the nearest target per elevation slice
+    (``o``, ``dx``, ``dy``, ``tan_e``: as `_wall_hits`).
+
+    Returns
+    -------
+    t_c : (n, J, T) float64
+        Horizontal entry distance into every target's circle, m (inf: missed).
+    t_occ : (n, J, M) float64
+        Nearest target that spans the slice's depth there, m (inf: none).
+    """
+    n, J = dx.shape
+    if not scene.n_targets:
+        return np.full((n, J, 0), np.inf), np.full((n, J, M), np.inf)
+    t_c = _ray_circle(o, dx, dy, scene.tgt_xy_world_m, scene.tgt_radius_m)              # (n, J, T)
+    t_occ = _within_depth(t_c, zs, tan_e, *scene.tgt_z_range_m()).min(axis=-1)              # (n, J, M)
+    return t_c, t_occ
+
+
+def _add_wall_echoes(out: _Echoes, scene: MsisScene, sub: _SubRays, echo: EchoModel, eff: MsisEffects,
+                     walls: tuple, wall_first, L_p: float, W: float) -> None:
+    """The echoes of the sub-rays whose first hit is a wall (and their multiples).
+
+    Parameters
+    ----------
+    walls : tuple
+        ``(s_idx, t_wall, cos_h)`` of `_wall_hits`.
+    wall_first : (n, J, M) bool
+        Sub-ray slices whose first hit is a wall.
+    L_p : float
+        Range length of the pulse, m.
+    W : float
+        Range length (pulse + bin, m) beyond which a slice's echo is spread thinner.
+    """
+    s_idx, t_wall, cos_h = walls
     kk, jj, mm = np.nonzero(wall_first)
-    if kk.size:
-        si = s_idx[kk, jj, mm]
-        th = t_wall[kk, jj, mm]
-        c3 = np.clip(cos_h[kk, jj, si] * cos_e[mm], 0.0, 1.0)
-        alpha = np.arccos(c3)
-        lvl = 10.0 ** ((echo.wall_db + scene.seg_reflectivity_db[si]) / 10.0)
-        rho0 = th / np.cos(sub.el_near[mm])
-        rho1 = th / np.cos(sub.el_far[mm])
-        tail = rho1 - rho0
-        dil = np.where(tail > W, W / np.maximum(tail, 1e-300), 1.0)
-        w = sub.w_h[jj] * sub.w_v[mm] * lvl * dil
-        add(kk, rho0, rho1 + L_p, w * wall_gain(alpha, echo, scene.seg_diffuse_db[si]))
-        if eff.multiples and echo.n_multiples > 0:
-            d = _diffuse_fraction(echo, scene.seg_diffuse_db[si])
-            spec = w * (1.0 - d) * np.exp(-(alpha / math.radians(echo.specular_width_deg)) ** 2)
-            for q in range(2, 2 + echo.n_multiples):
-                add(kk, q * rho0, q * rho1 + L_p, spec * 10.0 ** (-(q - 1) * echo.multiple_loss_db / 10.0))
+    if not kk.size:
+        return
+    si = s_idx[kk, jj, mm]
+    th = t_wall[kk, jj, mm]
+    c3 = np.clip(cos_h[kk, jj, si] * np.cos(sub.el)[mm], 0.0, 1.0)
+    alpha = np.arccos(c3)
+    lvl = 10.0 ** ((echo.wall_db + scene.seg_reflectivity_db[si]) / 10.0)
+    rho0 = th / np.cos(sub.el_near[mm])
+    rho1 = th / np.cos(sub.el_far[mm])
+    tail = rho1 - rho0
+    dil = np.where(tail > W, W / np.maximum(tail, 1e-300), 1.0)
+    w = sub.w_h[jj] * sub.w_v[mm] * lvl * dil
+    out.add(kk, rho0, rho1 + L_p, w * wall_gain(alpha, echo, scene.seg_diffuse_db[si]))
+    if eff.multiples and echo.n_multiples > 0:
+        d = _diffuse_fraction(echo, scene.seg_diffuse_db[si])
+        spec = w * (1.0 - d) * np.exp(-(alpha / math.radians(echo.specular_width_deg)) ** 2)
+        out.add_multiples(kk, rho0, rho1, L_p, spec, echo)
 
-    if scene.n_targets:
-        tlo, thi = scene.tgt_z_range_m()
-        e_min, e_max = float(sub.el_lo.min()), float(sub.el_hi.max())   # the pencil: both the tilt
-        with np.errstate(invalid="ignore"):
-            za = zs + t_c * math.tan(e_min)
-            zb = zs + t_c * math.tan(e_max)
-            olo = np.maximum(tlo, za)
-            ohi = np.minimum(thi, zb)
-            overlap = np.isfinite(t_c) & (olo <= ohi)
-            zstar = np.clip(zs + t_c * math.tan(sub.tilt), olo, ohi)
-            estar = np.arctan2(zstar - zs, t_c)                                             # (n, J, T)
-        mstar = np.argmin(np.abs(estar[..., None] - sub.el), axis=-1) if M > 1 else np.zeros(estar.shape, np.int64)
-        tf = np.take_along_axis(t_first, mstar.astype(np.int64), axis=2)                  # first hit at e*
-        visible = overlap & (tf >= t_c - 1e-9)
-        tv = np.where(visible, t_c, np.inf)
-        ti = np.argmin(tv, axis=-1)                                                         # (n, J)
-        tt = np.take_along_axis(tv, ti[..., None], axis=-1)[..., 0]
-        kk, jj = np.nonzero(np.isfinite(tt))
-        if kk.size:
-            tix = ti[kk, jj]
-            es = estar[kk, jj, tix]
-            rho = tt[kk, jj] / np.cos(es)
-            pat = _two_way_pattern(es - sub.tilt, sub.bw_v) if eff.beam_footprint else 1.0
-            lvl_db = scene.tgt_strength_db[tix] - 20.0 * np.log10(rho / TARGET_REF_RANGE_M)
-            p = sub.w_h[jj] * pat * 10.0 ** (lvl_db / 10.0)
-            add(kk, rho, rho + L_p, p)
-            if eff.multiples and echo.n_multiples > 0:
-                for q in range(2, 2 + echo.n_multiples):
-                    add(kk, q * rho, q * rho + L_p, p * 10.0 ** (-(q - 1) * echo.multiple_loss_db / 10.0))
 
-    # --- surface and seabed: analytic profiles, shadowed beyond the first wall that reaches
-    #     the boundary along each horizontal sub-ray and where a nearer obstacle blocks that elevation
+def _add_target_echoes(out: _Echoes, scene: MsisScene, zs: float, sub: _SubRays, echo: EchoModel,
+                       eff: MsisEffects, t_c, t_first, L_p: float) -> None:
+    """The echo of the nearest visible target along each horizontal sub-ray (and its multiples).
+
+    Parameters
+    ----------
+    t_c : (n, J, T) float
+        Horizontal entry distances into the targets (`_target_occluders`), m.
+    t_first : (n, J, M) float
+        Horizontal distance of the first hit per slice, m: a target behind it is hidden.
+    L_p : float
+        Range length of the pulse, m.
+    """
+    M = sub.el.size
+    tlo, thi = scene.tgt_z_range_m()
+    e_min, e_max = float(sub.el_lo.min()), float(sub.el_hi.max())   # the pencil: both the tilt
+    with np.errstate(invalid="ignore"):
+        za = zs + t_c * math.tan(e_min)
+        zb = zs + t_c * math.tan(e_max)
+        olo = np.maximum(tlo, za)
+        ohi = np.minimum(thi, zb)
+        overlap = np.isfinite(t_c) & (olo <= ohi)
+        zstar = np.clip(zs + t_c * math.tan(sub.tilt), olo, ohi)
+        estar = np.arctan2(zstar - zs, t_c)                                             # (n, J, T)
+    mstar = np.argmin(np.abs(estar[..., None] - sub.el), axis=-1) if M > 1 else np.zeros(estar.shape, np.int64)
+    tf = np.take_along_axis(t_first, mstar.astype(np.int64), axis=2)                  # first hit at e*
+    visible = overlap & (tf >= t_c - 1e-9)
+    tv = np.where(visible, t_c, np.inf)
+    ti = np.argmin(tv, axis=-1)                                                         # (n, J)
+    tt = np.take_along_axis(tv, ti[..., None], axis=-1)[..., 0]
+    kk, jj = np.nonzero(np.isfinite(tt))
+    if not kk.size:
+        return
+    tix = ti[kk, jj]
+    es = estar[kk, jj, tix]
+    rho = tt[kk, jj] / np.cos(es)
+    pat = _two_way_pattern(es - sub.tilt, sub.bw_v) if eff.beam_footprint else 1.0
+    lvl_db = scene.tgt_strength_db[tix] - 20.0 * np.log10(rho / TARGET_REF_RANGE_M)
+    p = sub.w_h[jj] * pat * 10.0 ** (lvl_db / 10.0)
+    out.add(kk, rho, rho + L_p, p)
+    if eff.multiples and echo.n_multiples > 0:
+        out.add_multiples(kk, rho, rho, L_p, p, echo)
+
+
+def _boundary_powers(scene: MsisScene, zs: float, sub: _SubRays, bins: _Bins, echo: EchoModel, eff: MsisEffects,
+                     t_h, t_first):
+    """Bin powers of the surface and the seabed: analytic profiles, shadowed beyond the first wall
+    that reaches the boundary along each horizontal sub-ray and where a nearer obstacle blocks
+    that elevation.
+
+    Parameters
+    ----------
+    t_h : (n, J, S) float
+        Horizontal distances to the segments (`_wall_hits`), m.
+    t_first : (n, J, M) float
+        Horizontal distance of the first hit per slice, m.
+
+    Returns
+    -------
+    (n, N) float64 or None
+        Linear powers; None if neither boundary is rendered or within reach.
+    """
+    n, J = t_first.shape[:2]
+    M = sub.el.size
+    D = scene.water_depth_m
     r_bin = (np.arange(bins.n) + 0.5) * bins.dr_m
     P_bnd = None
     for on, is_bed in ((eff.surface, False), (eff.seabed, True)):
@@ -1488,14 +1734,33 @@ def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bin
             reach &= t_first[:, :, m_bin] >= h_bin[None, None, :]
         pw = np.einsum("j,njb->nb", sub.w_h, reach.astype(np.float64)) * (10.0 ** (level / 10.0) * prof)[None, :]
         P_bnd = pw if P_bnd is None else P_bnd + pw
+    return P_bnd
 
+
+def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bins, echo: EchoModel,
+                   eff: MsisEffects, bursts) -> np.ndarray:
+    """Deterministic bin powers (n, N), linear (10^(dB/10)), of the echoes of n beams from sonar
+    positions o (n, 2) at world azimuths az (n,): walls, targets, multiples, surface, seabed and
+    the given aeration bursts (beam index within the n, r0, r1, power)."""
+    n = o.shape[0]
+    A = az[:, None] + sub.phi[None, :]
+    dx, dy = np.cos(A), np.sin(A)
+    tan_e = np.tan(sub.el)
+    L_p = 0.5 * bins.c_m_s * echo.pulse_s
+    W = L_p + bins.dr_m
+    out = _Echoes()
+    t_h, cos_h, s_idx, t_wall = _wall_hits(scene, o, dx, dy, zs, tan_e)
+    # targets: occluders per slice, echoes per horizontal sub-ray
+    t_c, t_occ = _target_occluders(scene, o, dx, dy, zs, tan_e, sub.el.size)
+    t_first = np.minimum(t_wall, t_occ)
+    wall_first = np.isfinite(t_wall) & (t_wall < t_occ)
+    _add_wall_echoes(out, scene, sub, echo, eff, (s_idx, t_wall, cos_h), wall_first, L_p, W)
+    if scene.n_targets:
+        _add_target_echoes(out, scene, zs, sub, echo, eff, t_c, t_first, L_p)
+    P_bnd = _boundary_powers(scene, zs, sub, bins, echo, eff, t_h, t_first)
     if bursts is not None and bursts[0].size:
-        add(*bursts)
-
-    if beams:
-        P = _deposit(n, bins, np.concatenate(beams), np.concatenate(r0s), np.concatenate(r1s), np.concatenate(ps))
-    else:
-        P = np.zeros((n, bins.n))
+        out.add(*bursts)
+    P = out.deposit(n, bins)
     if P_bnd is not None:
         P = P + P_bnd
     return P
@@ -1723,6 +1988,164 @@ class SimResult:
         }
 
 
+def _check_revolutions(revolutions) -> float:
+    """``revolutions`` as a float, refused unless finite and > 0 (turns, or sweeps in sector mode)."""
+    try:
+        revolutions = float(revolutions)
+    except (TypeError, ValueError):
+        raise MsisSimError(f"revolutions={revolutions!r} must be a number > 0") from None
+    if not (revolutions > 0 and math.isfinite(revolutions)):
+        raise MsisSimError(f"revolutions={revolutions!r} must be > 0")
+    return revolutions
+
+
+def _sonar_depth(scene: MsisScene, sonar_depth_m: float | None) -> float:
+    """Depth of the sonar, m (default: the scene's), refused unless between the surface and the seabed."""
+    zs = scene.sonar_depth_m if sonar_depth_m is None else float(sonar_depth_m)
+    if not 0.0 < zs < scene.water_depth_m:
+        raise MsisSimError(f"sonar_depth_m={zs} must lie between the surface and the seabed at {scene.water_depth_m} m")
+    return zs
+
+
+def _sim_trajectory(trajectory, scene: MsisScene, speed_m_s: float | None) -> "Trajectory":
+    """A `Trajectory` as given, or the scene's of a named kind (``speed_m_s``: only for a named one)."""
+    if not isinstance(trajectory, Trajectory):
+        return trajectory_from_name(str(trajectory), scene, speed_m_s=speed_m_s)
+    if speed_m_s is not None:
+        raise MsisSimError("speed_m_s is for a named trajectory; a Trajectory carries its own speed")
+    return trajectory
+
+
+def _sim_mounting(scene: MsisScene, x_vehicle_sonar) -> np.ndarray:
+    """(3,) float64 mounting ``(x_m, y_m, theta_rad)`` of the sonar on the vehicle (default: the scene's)."""
+    xvs = scene.x_vehicle_sonar if x_vehicle_sonar is None else np.asarray(x_vehicle_sonar, dtype=np.float64)
+    if xvs.shape != (3,) or not np.all(np.isfinite(xvs)):
+        raise MsisSimError(f"x_vehicle_sonar must be (x_m, y_m, theta_rad), got {x_vehicle_sonar!r}")
+    return xvs
+
+
+def _sim_effects(noise_free: bool, effects: MsisEffects | None,
+                 dr_noise: DeadReckoningNoise | None) -> tuple[MsisEffects, DeadReckoningNoise]:
+    """The parts of the echo model and the dead-reckoning noise to simulate (nothing random with ``noise_free``)."""
+    eff = MsisEffects.none() if noise_free else (effects or MsisEffects())
+    if noise_free:
+        dr_noise = DeadReckoningNoise.zero((dr_noise or DeadReckoningNoise()).rate_hz)
+    return eff, dr_noise or DeadReckoningNoise()
+
+
+def _ping_schedule(preset: MsisPreset, revolutions: float, t0_s: float):
+    """The pings of a recording: head angles, bearings and times.
+
+    Returns
+    -------
+    units : (K,) int
+        Head angles, 1/16 gradian.
+    head_rad, bearing_rad : (K,) float64
+        Head angles and beam bearings in the sonar frame (clockwise from above), rad.
+    time_s : (K,) float64
+        Ping times, s (every ``step_s`` from ``t0_s``).
+    """
+    if preset.mode == "continuous":
+        n_beams = max(1, int(round(revolutions * preset.beams_per_turn)))
+    else:
+        m = ((int(preset.sector_units[1]) - int(preset.sector_units[0])) % GRAD16_PER_TURN) // preset.step_units
+        n_beams = int(round(revolutions * m)) + 1
+    units = head_angle_units(n_beams, preset.step_units, mode=preset.mode, sector_units=preset.sector_units)
+    head_rad = _TWO_PI * units / GRAD16_PER_TURN
+    sense = 1 if preset.mounting == "upright" else -1
+    bearing = wrap_angle(sense * head_rad + math.radians(preset.bearing_offset_deg))
+    t = t0_s + preset.step_s * np.arange(n_beams)
+    return units, head_rad, bearing, t
+
+
+def _vehicle_poses(scene: MsisScene, trajectory: "Trajectory", xvs: np.ndarray, t, t0_s: float, zs: float,
+                   dr_noise: DeadReckoningNoise, seed: int):
+    """True poses at the pings, the dead reckoning (random stream ``[seed, 1]``), and the path checked.
+
+    Parameters
+    ----------
+    xvs : (3,) float64
+        Mounting of the sonar on the vehicle.
+    t : (K,) float64
+        Ping times, s.
+
+    Returns
+    -------
+    x_world_vehicle, x_world_sonar : (K, 3) float64
+        True poses of the vehicle and of the sonar at the pings.
+    poses_dr : Poses
+        Dead-reckoned vehicle poses.
+    dvl : dict of arrays
+        The simulated DVL (`dead_reckoning`).
+
+    Raises
+    ------
+    MsisSimError
+        The sonar's path crosses a wall or starts inside a solid one.
+    """
+    x_wv = trajectory.pose_at(t - t0_s)
+    x_ws = oplus(x_wv, xvs)
+    rng_dr = np.random.default_rng([int(seed), 1])
+    poses_dr, dvl = dead_reckoning(trajectory, t0_s, float(t[-1]), dr_noise, rng_dr)
+    dense = trajectory.pose_at(poses_dr.time_s - t0_s)
+    _check_path(scene, poses_dr.time_s, oplus(dense, xvs), zs)
+    return x_wv, x_ws, poses_dr, dvl
+
+
+def _render_intensity(scene: MsisScene, preset: MsisPreset, x_ws: np.ndarray, az, zs: float, sub: _SubRays,
+                      bins: _Bins, eff: MsisEffects, seed: int, noise_free: bool,
+                      progress: Callable[[int], None] | None) -> np.ndarray:
+    """The recorded counts of every beam: aeration bursts (random stream ``[seed, 2]``), echoes, then
+    per chunk of `CHUNK_BEAMS` beams its noise (stream ``[seed, 3, chunk]``) and quantisation.
+
+    Parameters
+    ----------
+    x_ws : (K, 3) float64
+        Sonar poses at the pings, world frame.
+    az : (K,) float64
+        World azimuths of the beams, rad.
+
+    Returns
+    -------
+    (K, N) uint8
+    """
+    n_beams = x_ws.shape[0]
+    bursts = _aeration_bursts(n_beams, preset, np.random.default_rng([int(seed), 2])) if eff.aeration else None
+    inten = np.empty((n_beams, bins.n), np.uint8)
+    # geometry in sub-chunks that fit in memory; random draws per fixed chunk of CHUNK_BEAMS beams
+    per_beam = sub.phi.size * sub.el.size * max(1, scene.n_segments + scene.n_targets)
+    geo = int(min(CHUNK_BEAMS, max(1, MAX_RAYS_X_SEGMENTS // per_beam)))
+    for ci, a in enumerate(range(0, n_beams, CHUNK_BEAMS)):
+        b = min(n_beams, a + CHUNK_BEAMS)
+        P = np.empty((b - a, bins.n))
+        for g in range(a, b, geo):
+            h = min(b, g + geo)
+            cb = None
+            if bursts is not None:
+                sel = (bursts[0] >= g) & (bursts[0] < h)
+                cb = (bursts[0][sel] - g, bursts[1][sel], bursts[2][sel], bursts[3][sel])
+            P[g - a:h - a] = _render_echoes(scene, x_ws[g:h, :2], az[g:h], zs, sub, bins, preset.echo, eff, cb)
+        rng = None if noise_free else np.random.default_rng([int(seed), 3, ci])
+        inten[a:b] = _quantise(_randomise(P, bins, preset.echo, eff, rng), preset)
+        if progress is not None:
+            progress(b - a)
+    return inten
+
+
+def _sim_beams(preset: MsisPreset, scene: MsisScene, seed: int, noise_free: bool, t, head_rad, inten,
+               bins: _Bins, c: float) -> Beams:
+    """The simulated `Beams`: times (K,) s, head angles (K,) rad, counts (K, N), bins at the true
+    sound speed ``c`` (m/s)."""
+    info = SonarInfo(model=preset.model, frequency_hz=preset.frequency_hz, beamwidth_h_rad=preset.beamwidth_h_rad,
+                     beamwidth_v_rad=preset.beamwidth_v_rad, mounting=preset.mounting,
+                     bearing_offset_rad=math.radians(preset.bearing_offset_deg),
+                     source=f"ulscal.sim.msis:{preset.name}:{scene.name}:seed={seed}"
+                            + (":noise_free" if noise_free else ""))
+    return Beams(time_s=t, head_angle_rad=head_rad, intensity=inten, n_bins=bins.n, range_m=bins.n * bins.dr_m,
+                 bin_length_m=bins.dr_m, db_low=preset.db_low, db_span=preset.db_span, gain=preset.gain,
+                 ad_interval_s=bins.tau_s, bits=preset.bits, sound_speed_m_s=c, info=info)
+
+
 def simulate_msis(scene, preset, *, revolutions: float = 1.0, trajectory="static", speed_m_s: float | None = None,
                   seed: int = 0, noise_free: bool = False, water: Water | None = None,
                   sonar_depth_m: float | None = None, x_vehicle_sonar=None, tilt_deg: float = 0.0,
@@ -1782,49 +2205,20 @@ def simulate_msis(scene, preset, *, revolutions: float = 1.0, trajectory="static
     if not isinstance(scene, MsisScene):
         scene = load_msis_scene(scene)
     preset = msis_preset(preset)
-    try:
-        revolutions = float(revolutions)
-    except (TypeError, ValueError):
-        raise MsisSimError(f"revolutions={revolutions!r} must be a number > 0") from None
-    if not (revolutions > 0 and math.isfinite(revolutions)):
-        raise MsisSimError(f"revolutions={revolutions!r} must be > 0")
-    zs = scene.sonar_depth_m if sonar_depth_m is None else float(sonar_depth_m)
-    if not 0.0 < zs < scene.water_depth_m:
-        raise MsisSimError(f"sonar_depth_m={zs} must lie between the surface and the seabed at {scene.water_depth_m} m")
+    revolutions = _check_revolutions(revolutions)
+    zs = _sonar_depth(scene, sonar_depth_m)
     if water is None:
         water = Water(scene.temperature_c, scene.salinity_psu, zs, acoustic_only=True)
     c = float(water.sound_speed_m_s())
-    if not isinstance(trajectory, Trajectory):
-        trajectory = trajectory_from_name(str(trajectory), scene, speed_m_s=speed_m_s)
-    elif speed_m_s is not None:
-        raise MsisSimError("speed_m_s is for a named trajectory; a Trajectory carries its own speed")
-    xvs = scene.x_vehicle_sonar if x_vehicle_sonar is None else np.asarray(x_vehicle_sonar, dtype=np.float64)
-    if xvs.shape != (3,) or not np.all(np.isfinite(xvs)):
-        raise MsisSimError(f"x_vehicle_sonar must be (x_m, y_m, theta_rad), got {x_vehicle_sonar!r}")
+    trajectory = _sim_trajectory(trajectory, scene, speed_m_s)
+    xvs = _sim_mounting(scene, x_vehicle_sonar)
     tilt = math.radians(float(tilt_deg))
-    eff = MsisEffects.none() if noise_free else (effects or MsisEffects())
-    if noise_free:
-        dr_noise = DeadReckoningNoise.zero((dr_noise or DeadReckoningNoise()).rate_hz)
-    dr_noise = dr_noise or DeadReckoningNoise()
+    eff, dr_noise = _sim_effects(noise_free, effects, dr_noise)
     sub = _subrays(preset, tilt, int(n_subrays[0]), int(n_subrays[1]), eff.beam_footprint)
 
     # --- pings: head angles, times, poses
-    if preset.mode == "continuous":
-        n_beams = max(1, int(round(revolutions * preset.beams_per_turn)))
-    else:
-        m = ((int(preset.sector_units[1]) - int(preset.sector_units[0])) % GRAD16_PER_TURN) // preset.step_units
-        n_beams = int(round(revolutions * m)) + 1
-    units = head_angle_units(n_beams, preset.step_units, mode=preset.mode, sector_units=preset.sector_units)
-    head_rad = _TWO_PI * units / GRAD16_PER_TURN
-    sense = 1 if preset.mounting == "upright" else -1
-    bearing = wrap_angle(sense * head_rad + math.radians(preset.bearing_offset_deg))
-    t = t0_s + preset.step_s * np.arange(n_beams)
-    x_wv = trajectory.pose_at(t - t0_s)
-    x_ws = oplus(x_wv, xvs)
-    rng_dr = np.random.default_rng([int(seed), 1])
-    poses_dr, dvl = dead_reckoning(trajectory, t0_s, float(t[-1]), dr_noise, rng_dr)
-    dense = trajectory.pose_at(poses_dr.time_s - t0_s)
-    _check_path(scene, poses_dr.time_s, oplus(dense, xvs), zs)
+    units, head_rad, bearing, t = _ping_schedule(preset, revolutions, t0_s)
+    x_wv, x_ws, poses_dr, dvl = _vehicle_poses(scene, trajectory, xvs, t, t0_s, zs, dr_noise, seed)
 
     # --- bins: the head's ADInterval at the nominal speed, echoes placed at the true one
     adi = preset.ad_interval_units()
@@ -1837,35 +2231,9 @@ def simulate_msis(scene, preset, *, revolutions: float = 1.0, trajectory="static
     detectable = np.nan_to_num(truth["echo_db"], nan=-np.inf) >= one_count_db
 
     # --- render
-    bursts = _aeration_bursts(n_beams, preset, np.random.default_rng([int(seed), 2])) if eff.aeration else None
-    az = x_ws[:, 2] + bearing
-    inten = np.empty((n_beams, bins.n), np.uint8)
-    # geometry in sub-chunks that fit in memory; random draws per fixed chunk of CHUNK_BEAMS beams
-    per_beam = sub.phi.size * sub.el.size * max(1, scene.n_segments + scene.n_targets)
-    geo = int(min(CHUNK_BEAMS, max(1, MAX_RAYS_X_SEGMENTS // per_beam)))
-    for ci, a in enumerate(range(0, n_beams, CHUNK_BEAMS)):
-        b = min(n_beams, a + CHUNK_BEAMS)
-        P = np.empty((b - a, bins.n))
-        for g in range(a, b, geo):
-            h = min(b, g + geo)
-            cb = None
-            if bursts is not None:
-                sel = (bursts[0] >= g) & (bursts[0] < h)
-                cb = (bursts[0][sel] - g, bursts[1][sel], bursts[2][sel], bursts[3][sel])
-            P[g - a:h - a] = _render_echoes(scene, x_ws[g:h, :2], az[g:h], zs, sub, bins, preset.echo, eff, cb)
-        rng = None if noise_free else np.random.default_rng([int(seed), 3, ci])
-        inten[a:b] = _quantise(_randomise(P, bins, preset.echo, eff, rng), preset)
-        if progress is not None:
-            progress(b - a)
-
-    info = SonarInfo(model=preset.model, frequency_hz=preset.frequency_hz, beamwidth_h_rad=preset.beamwidth_h_rad,
-                     beamwidth_v_rad=preset.beamwidth_v_rad, mounting=preset.mounting,
-                     bearing_offset_rad=math.radians(preset.bearing_offset_deg),
-                     source=f"ulscal.sim.msis:{preset.name}:{scene.name}:seed={seed}"
-                            + (":noise_free" if noise_free else ""))
-    beams = Beams(time_s=t, head_angle_rad=head_rad, intensity=inten, n_bins=bins.n, range_m=bins.n * bins.dr_m,
-                  bin_length_m=bins.dr_m, db_low=preset.db_low, db_span=preset.db_span, gain=preset.gain,
-                  ad_interval_s=bins.tau_s, bits=preset.bits, sound_speed_m_s=c, info=info)
+    inten = _render_intensity(scene, preset, x_ws, x_ws[:, 2] + bearing, zs, sub, bins, eff, seed, noise_free,
+                              progress)
+    beams = _sim_beams(preset, scene, seed, noise_free, t, head_rad, inten, bins, c)
     return SimResult(
         beams=beams, head_units=units, poses_true=Poses(t, x_wv),
         poses_dr=poses_dr, x_world_sonar=x_ws, range_true_m=truth["range_m"], incidence_true_rad=truth["incidence_rad"],
