@@ -2,8 +2,8 @@
 
 Every module of ``ulscal/`` is parsed with `ast` (module-level *and* function-level imports,
 relative imports resolved, ``importlib.import_module("ulscal…")`` with a literal name counted
-too); a package is ``ulscal.<name>`` (``ulscal/errors.py`` and the root ``ulscal/__init__.py``
-count as units of their own). The tests fail on
+too); a package is ``ulscal.<name>`` (``ulscal/errors.py``, ``ulscal/cores.py`` and the root
+``ulscal/__init__.py`` count as units of their own). The tests fail on
 
 1. an import cycle between packages;
 2. an import that runs up the layer order, or across one level (packages on one level do not
@@ -29,7 +29,7 @@ PKG = ROOT / "ulscal"
 
 #: Bottom to top; a package imports only packages on lower levels (docs/architecture.md).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("ulscal", "ulscal.errors"),                                   # the version, the typed-error base
+    ("ulscal", "ulscal.errors", "ulscal.cores"),                   # the version, the typed-error base, core count
     ("ulscal.geometry",),                                          # transforms, rays, fits, ray caster
     ("ulscal.optics", "ulscal.io", "ulscal.jigs", "ulscal.protocol"),
     ("ulscal.camera", "ulscal.laser"),

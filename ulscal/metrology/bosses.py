@@ -462,7 +462,11 @@ def _edge_posterior(p, d, sig, frame, m, g, e0, plane_f, plane_p, half_len_m, pl
     return mean, float(np.hypot(sd, wall_sys)), n, int(on_wall.sum()), edge_mass
 
 
-def _locate(p, c_nom, R, hx, hy, height, origin, search_m: float = 0.045):
+#: How far from its nominal place `_locate` looks for a boss face, m.
+_LOCATE_SEARCH_M = 0.045
+
+
+def _locate(p, c_nom, R, hx, hy, height, origin, search_m: float = _LOCATE_SEARCH_M):
     """Where the boss face really is, in the face plane, within ``search_m`` of its nominal
     place: the median of the points standing more than half the boss height above a robust
     fit of the plate around it. A badly calibrated scanner stretches a plate by a few percent,
@@ -490,7 +494,7 @@ def _locate(p, c_nom, R, hx, hy, height, origin, search_m: float = 0.045):
 
 def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None, d_jig=None,
                  global_planes: FanPlanes | None = None, size_sigma_mm: float = 0.02,
-                 margin_mm: float = 10.0) -> BossMeasurement:
+                 margin_mm: float = 10.0, tree=None) -> BossMeasurement:
     """Measure the front face of a boss (see the module docstring).
 
     Parameters
@@ -520,6 +524,9 @@ def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None,
         Standard uncertainty of the boss's face size (30 mm nominal), mm.
     margin_mm : float
         How far around the footprint points are considered, mm.
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``p_jig``: the points are first cut to a ball around the boss that holds
+        every point any step below uses (same result, one pass less over a full scan per step).
 
     Returns
     -------
@@ -531,6 +538,16 @@ def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None,
     height = 2 * hz
     c_nominal = T[:3, 3] - hz * R[:, 2]
     out = BossMeasurement(boss.name, False, centre_nominal_jig_m=c_nominal.copy())
+    if tree is not None:
+        # the farthest reach of any selection below: the search (±45 mm) plus the local fan-plane
+        # margin (25 mm) around the footprint, and from 16 mm before the face to the plate behind it
+        reach = float(np.linalg.norm([hx + _LOCATE_SEARCH_M + 0.025, hy + _LOCATE_SEARCH_M + 0.025,
+                                      height + 0.016]))
+        keep = np.sort(np.asarray(tree.query_ball_point(c_nominal, reach), dtype=np.int64))
+        p_jig = np.asarray(p_jig)[keep]
+        sigma_m = None if sigma_m is None else np.asarray(sigma_m)[keep]
+        frame = None if frame is None else np.asarray(frame)[keep]
+        d_jig = None if d_jig is None else np.asarray(d_jig)[keep]
     c_face, msg = _locate(p_jig, c_nominal, R, hx, hy, height, origin_jig)
     if c_face is None:
         out.message = msg

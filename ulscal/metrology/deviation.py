@@ -94,6 +94,10 @@ def _raycaster(jig):
     return _MESH_CACHE[key]
 
 
+#: Points per block of the closest-point search in `signed_deviation`.
+_CHUNK_POINTS = 1 << 19
+
+
 def signed_deviation(p_jig, jig, *, origin_jig, range_m=None, incidence_rad=None, sigma_m=None,
                      trust_m: float = 0.02, range_bin_m: float = 0.1, incidence_bin_deg: float = 10.0,
                      min_bin_points: int = 20) -> DeviationResult:
@@ -118,20 +122,25 @@ def signed_deviation(p_jig, jig, *, origin_jig, range_m=None, incidence_rad=None
     p = np.asarray(p_jig, dtype=float)
     o = np.asarray(origin_jig, dtype=float)
     rc = _raycaster(jig)
-    q, tri = rc.closest_points(p)
-    n = rc.triangle_normal[tri]
     tri_obj = rc.object_index
-    v = p - q
-    dist = np.linalg.norm(v, axis=1)
-    sign = np.where(np.einsum("ij,ij->i", v, n) >= 0, 1.0, -1.0)
-    dev = sign * dist
-    to_s = o - q
-    to_s /= np.linalg.norm(to_s, axis=1, keepdims=True)
+    dev, tri = np.empty(p.shape[0]), np.empty(p.shape[0], dtype=np.int64)
+    inc_model = None if incidence_rad is not None else np.empty(p.shape[0])
+    for a in range(0, p.shape[0], _CHUNK_POINTS):     # per point; in blocks so that N × 3 temporaries stay small
+        b = min(a + _CHUNK_POINTS, p.shape[0])
+        q, tri_c = rc.closest_points(p[a:b])
+        n = rc.triangle_normal[tri_c]
+        v = p[a:b] - q
+        dist = np.linalg.norm(v, axis=1)
+        dev[a:b] = np.where(np.einsum("ij,ij->i", v, n) >= 0, 1.0, -1.0) * dist
+        tri[a:b] = tri_c
+        if inc_model is not None:
+            to_s = o - q
+            to_s /= np.linalg.norm(to_s, axis=1, keepdims=True)
+            inc_model[a:b] = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, to_s)), 0.0, 1.0))
     if incidence_rad is not None:
         inc, inc_src = np.asarray(incidence_rad, dtype=float), "cloud"
     else:
-        inc = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, to_s)), 0.0, 1.0))
-        inc_src = "registered model normal and scanner position"
+        inc, inc_src = inc_model, "registered model normal and scanner position"
     if range_m is not None:
         rng, rng_src = np.asarray(range_m, dtype=float), "cloud"
     else:

@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ulscal.cores import worker_count
 from ulscal.geometry.transforms import apply_points
 from ulscal.metrology.bosses import (BossMeasurement, measure_boss, profile_fan_planes, profile_ray_directions)
 from ulscal.metrology.fits import (range_statistic, robust_plane, sphere_along_rays, sphere_with_covariance,
@@ -209,6 +210,7 @@ class MeasurementContext:
     stripe_end: np.ndarray | None = None
     _local: dict = field(default_factory=dict)
     _bosses: dict = field(default_factory=dict)
+    _groups: dict = field(default_factory=dict)
     _spheres: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -292,27 +294,69 @@ def _local_alignment(ctx: MeasurementContext, group: tuple) -> tuple[np.ndarray,
 # bosses and lengths
 # ------------------------------------------------------------------------------------------
 
-def _boss(ctx: MeasurementContext, name: str) -> BossMeasurement:
-    if name in ctx._bosses:
-        return ctx._bosses[name]
-    jig = ctx.jig
-    plate = _plate_of_boss(jig, name)
-    group = tuple([plate] + sorted(o.name for o in jig.objects if o.name.startswith(plate + "_boss")))
+def _boss_group_inputs(ctx: MeasurementContext, group: tuple) -> dict:
+    """What `measure_boss` needs for every boss of one plate group (cached): the group-aligned
+    points with their σ, profiles, k-d tree and the whole scan's fan planes in that frame."""
+    if group in ctx._groups:
+        return ctx._groups[group]
     near, Q, info = _local_alignment(ctx, group)
     T = np.asarray(info.get("T_correction", np.eye(4)))
-    sig = None if ctx.sigma_m is None else ctx.sigma_m[near]
-    fr = None if ctx.frame is None else ctx.frame[near]
     planes = None
     if ctx.fan_planes is not None:
         from ulscal.metrology.bosses import FanPlanes
 
         fp = ctx.fan_planes
         planes = FanPlanes(fp.ids, fp.normals @ T[:3, :3].T, apply_points(T, fp.centroids), fp.determined)
-    b = measure_boss(Q, sig, jig.object(name), origin_jig=apply_points(T, ctx.origin_jig),
-                     axis_jig=T[:3, :3] @ ctx.axis_jig, frame=fr, global_planes=planes)
-    b.local_alignment = {k: v for k, v in info.items() if k != "T_correction"}
-    ctx._bosses[name] = b
+    from scipy.spatial import cKDTree
+
+    out = {"p_jig": Q, "sigma_m": None if ctx.sigma_m is None else ctx.sigma_m[near],
+           "frame": None if ctx.frame is None else ctx.frame[near],
+           "origin_jig": apply_points(T, ctx.origin_jig), "axis_jig": T[:3, :3] @ ctx.axis_jig,
+           "global_planes": planes, "tree": cKDTree(Q),
+           "local_alignment": {k: v for k, v in info.items() if k != "T_correction"}}
+    ctx._groups[group] = out
+    return out
+
+
+def _boss_group(jig, name: str) -> tuple:
+    plate = _plate_of_boss(jig, name)
+    return tuple([plate] + sorted(o.name for o in jig.objects if o.name.startswith(plate + "_boss")))
+
+
+def _measure_boss_in_group(ctx: MeasurementContext, name: str) -> BossMeasurement:
+    g = dict(_boss_group_inputs(ctx, _boss_group(ctx.jig, name)))
+    local = g.pop("local_alignment")
+    b = measure_boss(g.pop("p_jig"), g.pop("sigma_m"), ctx.jig.object(name), **g)
+    b.local_alignment = local
     return b
+
+
+def _boss(ctx: MeasurementContext, name: str) -> BossMeasurement:
+    if name not in ctx._bosses:
+        ctx._bosses[name] = _measure_boss_in_group(ctx, name)
+    return ctx._bosses[name]
+
+
+def _prefetch_bosses(ctx: MeasurementContext, feats) -> None:
+    """Measure every boss the length features name, plate group by plate group, on threads
+    (`ulscal.cores.worker_count`, at most 4): the bosses are independent and their arithmetic is
+    large numpy operations, which run outside the GIL. Each result is the one `_boss` computes
+    alone; a group's shared inputs (k-d tree, copies) are dropped when its bosses are done."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    objects = {o.name for o in ctx.jig.objects}
+    names = list(dict.fromkeys(n for f in feats if f.definition.get("method") == "boss_centre_distance"
+                               for n in (f.definition["from"], f.definition["to"])
+                               if n not in ctx._bosses and n in objects))
+    by_group: dict = {}
+    for n in names:
+        by_group.setdefault(_boss_group(ctx.jig, n), []).append(n)
+    for group, members in by_group.items():
+        _boss_group_inputs(ctx, group)                 # shared, cached: computed once, before the threads
+        with ThreadPoolExecutor(worker_count(min(len(members), 4))) as ex:
+            for n, b in zip(members, ex.map(lambda n: _measure_boss_in_group(ctx, n), members)):
+                ctx._bosses[n] = b
+        ctx._groups.pop(group, None)
 
 
 def _length(ctx, f) -> FeatureResult:
@@ -668,15 +712,19 @@ _METHODS = {"boss_centre_distance": _length, "sphere_fit_diameter": _sphere_diam
             "plane_fit_form": _flatness, "plane_fit": _plane}
 
 
-def measure_features(ctx: MeasurementContext, names=None) -> list[FeatureResult]:
+def measure_features(ctx: MeasurementContext, names=None, progress=None) -> list[FeatureResult]:
     """Measure the jig's features (all, or those named), in the model file's order.
 
     Features whose ``definition.method`` is not known here are returned unmeasured with a
     message (and fail if toleranced): a model never silently loses a measurand.
+    ``progress(k, n, name)``, if given, is called before the k-th of n features.
     """
     out, planes = [], {}
     feats = [f for f in ctx.jig.features if names is None or f.name in names]
-    for f in feats:
+    _prefetch_bosses(ctx, feats)
+    for k, f in enumerate(feats, 1):
+        if progress is not None:
+            progress(k, len(feats), f.name)
         m = f.definition.get("method")
         if m == "plane_normal_angle":
             continue

@@ -307,6 +307,10 @@ def _fitted_scales(r_kept, scales, keep) -> np.ndarray:
     return np.sqrt(c2) * s**a
 
 
+#: Largest bootstrap block of `range_statistic`, values (32 MB of float64).
+_BOOT_CHUNK_VALUES = 1 << 22
+
+
 def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
                     rng=0) -> tuple[float, float, float]:
     """Range (max − min) of residuals after trimming, with its sampling uncertainty.
@@ -350,11 +354,18 @@ def range_statistic(r, *, fraction: float = 0.0, scales=None, n_boot: int = 300,
         core = np.abs(r - np.median(r)) <= 6.0 * robust_sigma(r)
         sc = _fitted_scales(r[core], np.asarray(scales, dtype=float), core)
     g = np.random.default_rng(rng)
-    sims = g.normal(0.0, 1.0, (n_boot, r.size)) * sc[None, :]
     k = int(np.floor(fraction * r.size))
-    if k > 0:
-        srt = np.sort(np.abs(sims), axis=1)
-        thr = srt[:, -k - 1][:, None]
-        sims = np.where(np.abs(sims) <= thr, sims, np.nan)
-    rng_b = np.nanmax(sims, axis=1) - np.nanmin(sims, axis=1)
+    rng_b = np.empty(n_boot)
+    rows = max(1, _BOOT_CHUNK_VALUES // max(r.size, 1))   # bounded memory: the draws in blocks of rows, same stream
+    for a in range(0, n_boot, rows):
+        sims = g.normal(0.0, 1.0, (min(rows, n_boot - a), r.size))
+        sims *= sc[None, :]
+        if k > 0:
+            mag = np.abs(sims)
+            thr = np.partition(mag, r.size - k - 1, axis=1)[:, r.size - k - 1][:, None]
+            keep_b = mag <= thr
+            rng_b[a:a + sims.shape[0]] = (np.where(keep_b, sims, -np.inf).max(axis=1)
+                                          - np.where(keep_b, sims, np.inf).min(axis=1))
+        else:
+            rng_b[a:a + sims.shape[0]] = sims.max(axis=1) - sims.min(axis=1)
     return val, float(np.std(rng_b, ddof=1)), float(np.mean(rng_b))

@@ -39,6 +39,7 @@ of the scan's own geometry (`ulscal.metrology.features`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -243,11 +244,26 @@ def _evaluate(p, tgt: _Target, T, d_in):
     return float(ok.mean()), float(np.sqrt(np.mean(r[ok] ** 2)))
 
 
+#: Most voxels the coarse FPFH + RANSAC search works on: a scanned surface at 1 cm voxels is a few
+#: thousand; a cloud of volume noise would be millions (hours of FPFH), so the voxel grows instead.
+_FPFH_MAX_VOXELS = 40000
+
+
+def _fpfh_voxels(cloud, voxel: float):
+    """``cloud`` voxel-downsampled at ``voxel`` m, or at a coarser voxel that leaves at most
+    `_FPFH_MAX_VOXELS` points (returns the cloud and the voxel used)."""
+    s = cloud.voxel_down_sample(voxel)
+    while len(s.points) > _FPFH_MAX_VOXELS:
+        voxel *= 1.05 * math.sqrt(len(s.points) / _FPFH_MAX_VOXELS)
+        s = cloud.voxel_down_sample(voxel)
+    return s, voxel
+
+
 def _fpfh(src_p, model: ModelPoints, seed: int, voxel=0.01):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    s = _o3d_cloud(src_p).voxel_down_sample(voxel)
+    s, voxel = _fpfh_voxels(_o3d_cloud(src_p), voxel)
     s.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
     s.orient_normals_towards_camera_location(np.zeros(3))
     t = _o3d_cloud(model.p_jig, model.n_jig).voxel_down_sample(voxel)
@@ -288,7 +304,7 @@ def _pose_covariance(p_body, T, tgt: "_Target", d_in):
 
 def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_verify: int = 3,
              seed: int = 0, max_points: int = 8000, final_points: int = 30000,
-             min_fitness: float = 0.3) -> RegistrationResult:
+             min_fitness: float = 0.3, progress=None) -> RegistrationResult:
     """Register a scan to the jig model (module docstring).
 
     Parameters
@@ -312,6 +328,8 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
         Subsample sizes of the ICP stages and of the final fit.
     min_fitness : float
         Below this fraction of the scan on the model, registration fails.
+    progress : callable, optional
+        ``progress(message)`` at each stage (coarse search, restarts, final fit).
 
     Returns
     -------
@@ -351,7 +369,9 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
     if coarse in ("auto", "mount"):
         T, _ = _icp(src, tgt, T0, sched)
         candidates.append((given, T) + _evaluate(src, tgt, T, d_in))
+    say = progress or (lambda msg: None)
     if coarse == "fpfh" or (coarse == "auto" and candidates[0][2] < 0.8):
+        say("coarse search by FPFH features and RANSAC (the mounting pose does not fit)")
         try:
             Tf = _fpfh(p, model, seed)
             T, _ = _icp(src, tgt, Tf, sched)
@@ -368,6 +388,7 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
 
     notes = []
     verify = []
+    say(f"{n_verify} restarts to check that the pose is unique")
     for _round in range(2):
         verify = []
         better = None
@@ -401,6 +422,7 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
         origin = "verify"
 
     # final fit on a larger subsample, then the figures of merit on it
+    say("final fit")
     big = p if p.shape[0] <= final_points else p[rng.choice(p.shape[0], final_points, replace=False)]
     src_big = big
     T_final, _ = _icp(src_big, tgt, T, (d_in,), iters=30)

@@ -64,14 +64,15 @@ def build_report(scan, jig, *, coarse: str = "auto", seed: int = 0, T_init=None,
 
     say = progress or (lambda msg: None)
     say(f"registering {scan.xyz.shape[0]} points to {jig.name}")
-    reg = register(scan.xyz, jig, T_init=T_init, coarse=coarse, sigma_m=scan.attr("sigma_m"), seed=seed)
+    reg = register(scan.xyz, jig, T_init=T_init, coarse=coarse, sigma_m=scan.attr("sigma_m"), seed=seed,
+                   progress=lambda msg: say(f"  {msg}"))
     p_jig = apply_points(reg.T_jig_body, scan.xyz)
     origin = reg.T_jig_body[:3, 3]
     say("measuring the features")
     ctx = MeasurementContext(p_jig, scan.attr("sigma_m"), scan.attr("frame"), origin, jig,
                              rot_sigma_rad=float(np.radians(reg.sigma_rotation_deg)),
                              axis_jig=reg.T_jig_body[:3, 2], row_px=scan.attr("row_px"))
-    feats = measure_features(ctx)
+    feats = measure_features(ctx, progress=lambda k, n, name: say(f"  feature {k}/{n}: {name}"))
     say("signed deviation from the model")
     dev = signed_deviation(p_jig, jig, origin_jig=origin, range_m=scan.attr("range_m"),
                            incidence_rad=scan.attr("incidence_rad"), sigma_m=scan.attr("sigma_m"))

@@ -15,42 +15,12 @@ environment of that moment are what every later pool's workers start from.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["worker_count", "run_ordered"]
+from ulscal.cores import WORKERS_ENV, worker_count
 
-WORKERS_ENV = "ULSCAL_WORKERS"
-
-
-def worker_count(n_jobs: int | None = None) -> int:
-    """Processes to use for ``n_jobs`` independent jobs (at least 1, at most ``n_jobs``).
-
-    ``ULSCAL_WORKERS`` (an integer ≥ 1) overrides the default, the number of cores this process
-    may run on (its CPU affinity).
-
-    Raises
-    ------
-    ValueError
-        ``ULSCAL_WORKERS`` is set to something other than a positive integer.
-    """
-    env = os.environ.get(WORKERS_ENV, "").strip()
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"{WORKERS_ENV}={env!r}: give a positive integer (1: no worker processes)")
-    else:
-        try:
-            n = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            n = os.cpu_count() or 1
-    if n_jobs is not None:
-        n = min(n, int(n_jobs))
-    return max(1, n)
+__all__ = ["worker_count", "run_ordered", "WORKERS_ENV"]
 
 
 def run_ordered(fn: Callable, jobs: Iterable[tuple], *, workers: int | None = None,
