@@ -40,47 +40,48 @@ def add_calibrate_parser(subparsers):
         help="calibrate the scanner (camera intrinsics, …) and write its calibration file",
         description=(__doc__ or "").split("\n\n")[0],
     )
-    stages = p.add_subparsers(title="what to calibrate", metavar="STAGE")
+    stages = p.add_subparsers(title="what to calibrate", metavar="STAGE", required=True)
     i = stages.add_parser(
         "intrinsics",
         help="camera intrinsics from a folder of target images",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    i.add_argument("--images", required=True, metavar="DIR", help="folder of target images (PNG, JPEG, …)")
-    i.add_argument("--target", required=True, metavar="SPEC",
+    from ulscal.cli.validate import NONNEG, POSITIVE, PathArg, Spec, Text
+
+    i.add_argument("--images", required=True, metavar="DIR", type=PathArg("in-dir", "folder of images"),
+                   help="folder of target images (PNG, JPEG, …)")
+    i.add_argument("--target", required=True, metavar="SPEC", type=Spec("a target spec, e.g. chessboard:9x6:25mm"),
                    help="target: chessboard:COLSxROWS:SQUARE_mm or charuco:SXxSY:SQUARE_mm:MARKER_mm[:DICT]")
-    i.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (JSON)")
+    i.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
+                   help="calibration file to write (JSON)")
     i.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
-    i.add_argument("--report", metavar="DIR", help="also write report.html / report.json with plots into DIR")
-    i.add_argument("--serial", metavar="SN",
+    i.add_argument("--report", metavar="DIR", type=PathArg("out-dir"),
+                   help="also write report.html / report.json with plots into DIR")
+    i.add_argument("--serial", metavar="SN", type=Text("a serial number"),
                    help="serial number of the device the calibration belongs to (default: the --device profile's)")
-    i.add_argument("--device", metavar="NAME",
+    i.add_argument("--device", metavar="NAME", type=PathArg("name-or-file", "device profile"),
                    help="device profile (name or JSON path) whose port, laser, head and stepper geometry go into "
                         "the file")
     i.add_argument("--holdout", default="0.2", metavar="N|FRACTION",
+                   type=Spec("a count of views or a fraction in [0, 1)", parse_holdout, keep_text=True),
                    help="views held out for the held-out RMS: a count (the last N images by name) or a fraction; "
                         "0 = none (default: %(default)s)")
     i.add_argument("--model", default="k1k2p1p2k3", choices=["k1k2", "k1k2p1p2", "k1k2p1p2k3", "rational"],
                    help="distortion model (default: %(default)s)")
-    i.add_argument("--outlier-factor", type=float, default=3.0,
+    i.add_argument("--outlier-factor", type=POSITIVE, default=3.0,
                    help="views with RMS > max(FACTOR × median view RMS, --outlier-floor-px) are dropped "
                         "(default: %(default)s)")
-    i.add_argument("--outlier-floor-px", type=float, default=0.1,
+    i.add_argument("--outlier-floor-px", type=NONNEG, default=0.1,
                    help="lower bound of the outlier threshold, px (default: %(default)s)")
     i.add_argument("--no-outlier-rejection", action="store_true", help="keep every view")
     i.add_argument("--strict", action="store_true", help="fail if any image gives no corners")
-    i.add_argument("--opencv-yaml", metavar="FILE", help="also export OpenCV FileStorage YAML")
-    i.add_argument("--ros-yaml", metavar="FILE", help="also export ROS camera_info YAML")
+    i.add_argument("--opencv-yaml", metavar="FILE", type=PathArg("out-file"),
+                   help="also export OpenCV FileStorage YAML")
+    i.add_argument("--ros-yaml", metavar="FILE", type=PathArg("out-file"), help="also export ROS camera_info YAML")
     i.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     i.set_defaults(func=run_intrinsics)
-    p.set_defaults(func=lambda args: _no_stage(p))
     return stages
-
-
-def _no_stage(parser) -> int:
-    parser.print_help(sys.stderr)
-    return EXIT_BAD_INPUT
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -195,9 +196,8 @@ def _run_intrinsics(args, rejected: dict) -> int:
     rule = None if args.no_outlier_rejection else OutlierRule(args.outlier_factor, args.outlier_floor_px)
 
     fd = detect_folder(args.images, target, progress=not args.no_progress)
-    for name, err in fd.failures.items():
-        print(f"ulscal calibrate intrinsics: {err}", file=sys.stderr)
-    rejected.update(fd.rejected)
+    notes = [str(err) for err in fd.failures.values()]     # printed once the calibration can go ahead: a
+    rejected.update(fd.rejected)                            # refusal is one line that names them all
     if fd.n_images == 0:
         raise CalibrationError(f"no images in {args.images} (looked for *.png, *.jpg, … ; other files: "
                                f"{', '.join(fd.skipped) or 'none'}): give the folder of target images")
@@ -211,13 +211,13 @@ def _run_intrinsics(args, rejected: dict) -> int:
         for d in [d for d in dets if d.image_size != size]:
             rejected[d.file] = (f"wrong_image_size: {d.image_size[0]}×{d.image_size[1]} px, the other images are "
                                 f"{size[0]}×{size[1]} px: all images must come from one camera mode")
-            print(f"ulscal calibrate intrinsics: {d.file}: {rejected[d.file]}", file=sys.stderr)
+            notes.append(f"{d.file}: {rejected[d.file]}")
         dets = [d for d in dets if d.image_size == size]
         dup = duplicate_views(dets)
         for f, first in dup.items():
             rejected[f] = (f"duplicate_view: the same board pose as {first} (its corners within 0.5 px): a copy or "
                            "a retake without moving adds no geometry and would be counted twice")
-            print(f"ulscal calibrate intrinsics: {f}: {rejected[f]}", file=sys.stderr)
+            notes.append(f"{f}: {rejected[f]}")
         dets = [d for d in dets if d.file not in dup]
     if len(dets) < MIN_VIEWS:
         why = "; ".join(f"{k}: {v}" for k, v in rejected.items())
@@ -225,6 +225,8 @@ def _run_intrinsics(args, rejected: dict) -> int:
         raise CalibrationError(f"only {len(dets)} of {fd.n_images} images in {args.images}{good} gave usable corners; at "
                                f"least {MIN_VIEWS} views are needed{' (' + why + ')' if why else ''}: fix or "
                                "retake the images")
+    for note in notes:
+        print(f"ulscal calibrate intrinsics: {note}", file=sys.stderr)
     res = calibrate_intrinsics([d.object_points for d in dets], [d.corners_px for d in dets], dets[0].image_size,
                                names=[d.file for d in dets], corner_ids=[d.ids for d in dets], model=args.model,
                                outlier_rule=rule, holdout=holdout)

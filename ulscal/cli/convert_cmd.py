@@ -45,18 +45,23 @@ written)."""
 def add_convert_parser(sub) -> None:
     import argparse
 
+    from ulscal.cli.validate import COUNT, FINITE, NONNEG, PathArg
+
     p = sub.add_parser("convert", help="raw capture or scan frames → metric point cloud (PLY with attributes, E57, LAS)",
                        description=CONVERT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", metavar="INPUT", help="raw capture (.ulsraw) or scan folder (manifest.json + frames/)")
+    p.add_argument("input", metavar="INPUT", type=PathArg("in-any", "capture file or scan folder"),
+                   help="raw capture (.ulsraw) or scan folder (manifest.json + frames/)")
     p.add_argument("--cal", "--calibration", dest="cal", required=True, metavar="FILE",
+                   type=PathArg("in-file", "calibration file", json=True),
                    help="calibration file of the scanner (JSON); --calibration is the same option")
-    p.add_argument("--out", required=True, metavar="FILE", help="cloud to write: .ply, .e57 or .las")
-    p.add_argument("--temperature-c", type=float, help="water temperature, °C (default: the scan's record)")
-    p.add_argument("--salinity-psu", type=float, help="water salinity, PSU (default: the scan's record)")
+    p.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
+                   help="cloud to write: .ply, .e57 or .las")
+    p.add_argument("--temperature-c", type=FINITE, help="water temperature, °C (default: the scan's record)")
+    p.add_argument("--salinity-psu", type=NONNEG, help="water salinity, PSU (default: the scan's record)")
     p.add_argument("--allow-other-calibration", action="store_true",
                    help="raw capture: convert with a calibration other than the one recorded in the capture "
                         "(same device), with a warning, instead of refusing")
-    p.add_argument("--chunk-profiles", type=_positive_int, default=256, metavar="N",
+    p.add_argument("--chunk-profiles", type=COUNT, default=256, metavar="N",
                    help="raw capture: profiles triangulated per chunk (default: %(default)s)")
     p.add_argument("--no-blur-correction", action="store_true",
                    help="do not correct the stripe columns for the along-stripe lens blur (ulscal.laser.blur; "
@@ -64,18 +69,6 @@ def add_convert_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the conversion summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_convert_cmd)
-
-
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer ≥ 1; got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer ≥ 1; got {v}")
-    return v
 
 
 def run_convert_cmd(args) -> int:
@@ -88,6 +81,7 @@ def run_convert_cmd(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
+            _check_scan_folder(args.input)
             summary = convert(args.input, args.cal, args.out, temperature_c=args.temperature_c,
                               salinity_psu=args.salinity_psu, allow_other_calibration=args.allow_other_calibration,
                               chunk_profiles=args.chunk_profiles, blur_correction=not args.no_blur_correction,
@@ -102,6 +96,22 @@ def run_convert_cmd(args) -> int:
     else:
         print(f"wrote {summary['n_points']} points to {args.out} (metadata: {cloud_meta_path(args.out)})")
     return 0
+
+
+def _check_scan_folder(path) -> None:
+    """A scan folder's manifest.json must be a JSON object of `ulscal sim scan`'s schema (read by
+    `ulscal.cli.validate`, which names the file whatever is wrong with it)."""
+    from pathlib import Path
+
+    from ulscal.cli.sim_cmd import SIMSCAN_SCHEMA
+    from ulscal.cli.validate import BadArgumentError, read_json_object
+
+    manifest = Path(path) / "manifest.json"
+    if Path(path).is_dir() and manifest.is_file():
+        schema = read_json_object(manifest, "", "scan manifest").get("schema")
+        if schema != SIMSCAN_SCHEMA:
+            raise BadArgumentError(f"{manifest}: schema is {schema!r}, expected {SIMSCAN_SCHEMA!r}: not a scan folder "
+                                   "written by `ulscal sim scan`")
 
 
 def _print_warnings(caught) -> None:

@@ -45,10 +45,11 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
 
     t_demo = time.perf_counter()
     dev = load_device(device)                   # the camera and port of stages 2–5 too
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     water = Water(temperature_c, salinity_psu)
     n_w = water.refractive_index(dev.laser.wavelength_nm)
+    _check_scan(dev, sector_deg, step_deg)      # refused before the folder is made or anything is rendered
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     rc = dev.refractive_camera(n_w)
     cam = rc.camera
     hfov, vfov = cam.fov_deg()
@@ -113,6 +114,17 @@ def run_demo(out_dir, *, device: str = "uls100", temperature_c: float = 10.0, sa
     (out / "demo.json").write_text(json.dumps(to_plain(summary), indent=2))
     _print_summary(out, summary)
     return 0
+
+
+def _check_scan(dev, sector_deg, step_deg: float) -> None:
+    """The jig scan's sector inside the head's and its step at least one motor step (a smaller one
+    would be scanned at one motor step)."""
+    from ulscal.cli.validate import check_motor_step
+    from ulscal.scanner.kinematics import HeadKinematics
+
+    kin = HeadKinematics.from_head_spec(dev.head)
+    kin.check_in_sector([float(a) for a in sector_deg])
+    check_motor_step(float(step_deg), kin.step_deg, device=dev.name)
 
 
 def _calibration_stage(out: Path, device: str, *, rig_stops=None, n_boards: int = 14) -> dict:

@@ -34,30 +34,30 @@ def _add_demo(sub) -> None:
             "everything lands in --out, with demo.json as the summary."
         ),
     )
-    p.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
-    p.add_argument("--device", default="uls100", help="reference device profile: uls100 or wide (default: %(default)s)")
-    p.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
-    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
-    p.add_argument("--step-deg", type=float, default=0.108, help="head step between profiles of the jig scan, degrees "
-                   "(default: %(default)s = 6 motor steps; coarser is faster, but the far boss edges need ≤ 0.108°; "
-                   "0.054° measures them best)")
-    p.add_argument("--sector", default="-76:74", metavar="A:B",
+    from ulscal.cli.validate import ANGLE_STEP, FINITE, NONNEG, Number, PathArg, angle_pair
+
+    p.add_argument("--out", default="demo_out", type=PathArg("out-dir"), help="output folder (default: %(default)s)")
+    p.add_argument("--device", default="uls100", type=PathArg("name-or-file", "device profile"),
+                   help="reference device profile: uls100 or wide (default: %(default)s)")
+    p.add_argument("--temperature-c", type=FINITE, default=10.0, help="water temperature, °C (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=NONNEG, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--step-deg", type=ANGLE_STEP, default=0.108, help="head step between profiles of the jig scan, "
+                   "degrees, at least one motor step (default: %(default)s = 6 motor steps; coarser is faster, but the "
+                   "far boss edges need ≤ 0.108°; 0.054° measures them best)")
+    p.add_argument("--sector", default="-76:74", metavar="A:B", type=angle_pair("A:B in degrees, e.g. -68:72"),
                    help="head angles of the jig scan, degrees (default: %(default)s, the whole jig)")
-    p.add_argument("--rig-stops", type=int, default=None, metavar="N",
-                   help="rig stops of the factory station (default: 21)")
-    p.add_argument("--boards", type=int, default=14, metavar="N", help="board views of the station (default: %(default)s)")
+    p.add_argument("--rig-stops", type=Number(int, 1, 1000), default=None, metavar="N",
+                   help="rig stops of the factory station, 1..1000 (default: 21)")
+    p.add_argument("--boards", type=Number(int, 3, 1000), default=14, metavar="N",
+                   help="board views of the station, 3..1000 (default: %(default)s)")
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args) -> int:
     from ulscal.cli.demo import run_demo
 
-    try:
-        a, b = (float(x) for x in args.sector.split(":"))
-    except ValueError:
-        raise SystemExit(f"ulscal demo: --sector must be A:B in degrees, e.g. -68:72; got {args.sector!r}") from None
     return run_demo(args.out, device=args.device, temperature_c=args.temperature_c, salinity_psu=args.salinity_psu,
-                    step_deg=args.step_deg, sector_deg=(a, b), rig_stops=args.rig_stops, n_boards=args.boards)
+                    step_deg=args.step_deg, sector_deg=args.sector, rig_stops=args.rig_stops, n_boards=args.boards)
 
 
 def _add_water(sub) -> None:
@@ -74,13 +74,16 @@ def _add_water(sub) -> None:
             "See docs/sound_speed.md."
         ),
     )
-    p.add_argument("--temperature-c", type=float, required=True, help="in-situ temperature (ITS-90), °C")
-    p.add_argument("--salinity-psu", type=float, default=0.0, help="practical salinity, PSU (default: %(default)s)")
-    p.add_argument("--depth-m", type=float, default=0.0, help="depth, m, for sound speed (default: %(default)s)")
-    p.add_argument("--wavelength-nm", type=float, default=532.0, help="vacuum wavelength, nm (default: %(default)s)")
+    from ulscal.cli.validate import FINITE, NONNEG, POSITIVE, Number
+
+    p.add_argument("--temperature-c", type=FINITE, required=True, help="in-situ temperature (ITS-90), °C")
+    p.add_argument("--salinity-psu", type=NONNEG, default=0.0, help="practical salinity, PSU (default: %(default)s)")
+    p.add_argument("--depth-m", type=Number(float, 0.0, 11000.0), default=0.0,
+                   help="depth, 0..11000 m, for sound speed (default: %(default)s)")
+    p.add_argument("--wavelength-nm", type=POSITIVE, default=532.0, help="vacuum wavelength, nm (default: %(default)s)")
     p.add_argument("--sound-speed-model", choices=("teos10", "unesco", "mackenzie", "marczak"), default="teos10",
                    help="sound-speed model (default: %(default)s)")
-    p.add_argument("--latitude-deg", type=float, default=45.0,
+    p.add_argument("--latitude-deg", type=Number(float, -90.0, 90.0), default=45.0,
                    help="latitude, degrees, for the depth-to-pressure conversion (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=_run_water)
@@ -127,8 +130,16 @@ def _run_water(args) -> int:
     return 0
 
 
+class Parser(argparse.ArgumentParser):
+    """The parser of ``ulscal`` and (by argparse's default) of every subcommand: a usage error is
+    one line on stderr, ``PROG: error: MESSAGE (see PROG --help)``, exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(str(message).split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="ulscal",
         description=(__doc__ or "").splitlines()[0],
         epilog=EPILOG,
@@ -167,46 +178,112 @@ class Terminated(KeyboardInterrupt):
     removed, captures closed, the emulator stopped)."""
 
 
-def _raise_terminated(signum, frame):
-    raise Terminated(f"terminated by signal {signum}")
+#: The signal (SIGINT, SIGTERM) received while a command runs, if any.
+_received: list = []
+
+
+def _importing(frame) -> bool:
+    """The main thread is inside an import (its stack holds importlib's frames)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_signal(signum, frame):
+    """SIGINT → KeyboardInterrupt, SIGTERM → `Terminated`, raised where the main thread is — but
+    not inside an import: an exception raised there can be swallowed or turned into an
+    ImportError by the module being imported (numpy's C extension does), and a half-imported
+    extension can fail the exit. There the signal is sent again 20 ms later, until the import
+    is over."""
+    import os
+    import signal
+    import threading
+
+    if not _received:
+        _received.append(signum)
+    if _importing(frame):
+        t = threading.Timer(0.02, os.kill, (os.getpid(), signum))
+        t.daemon = True
+        t.start()
+        return
+    if signum == signal.SIGTERM:
+        raise Terminated(f"terminated by signal {signum}")
+    raise KeyboardInterrupt
 
 
 @contextlib.contextmanager
-def _sigterm_as_keyboard_interrupt():
-    """While a command runs, SIGTERM raises `Terminated` (a KeyboardInterrupt) instead of
-    ending the process on the spot with no cleanup; the previous handler is restored after.
-    Only the main thread can set handlers: elsewhere SIGTERM keeps its handler."""
+def _signals_as_interrupts():
+    """While ``ulscal`` runs (from before its imports), SIGINT and SIGTERM raise KeyboardInterrupt /
+    `Terminated` (`_on_signal`) instead of ending the process on the spot with no cleanup; the
+    previous handlers are restored after. Only the main thread can set handlers: elsewhere the
+    signals keep theirs."""
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    _received.clear()
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def command_parser(parser, args):
+    """The parser of the command that ``args`` runs (the one whose ``func`` default it holds)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found = command_parser(sub, args)
+                if found is not None:
+                    return found
+    return parser if parser._defaults.get("func") is getattr(args, "func", None) else None
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
-        parser.print_help()
-        return 0
+    """Parse, check the paths (`ulscal.cli.validate.check_paths`), run the command. Bad input is
+    exit 2 with one line on stderr (usage errors: argparse's SystemExit(2); an OSError that escapes
+    a command: "cannot read or write a file"); SIGINT and SIGTERM, from before the first import
+    on, end with exit 130 / 143 and one line (`_on_signal`)."""
     from ulscal.errors import UlscalError
 
     try:
-        with _sigterm_as_keyboard_interrupt():
+        with _signals_as_interrupts():
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            if not hasattr(args, "func"):
+                parser.print_help()
+                return 0
+            from ulscal.cli.validate import check_paths
+
+            check_paths(command_parser(parser, args), args)
             return int(args.func(args) or 0)
     except UlscalError as e:
-        print(f"ulscal: error: {e}", file=sys.stderr)
+        print(f"ulscal: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as e:
-        terminated = isinstance(e, Terminated)
-        print(f"ulscal: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
-        return 128 + (15 if terminated else 2)
+    except OSError as e:                             # the file system refused (disk full, permissions …)
+        if _received:                                # — unless a signal is what really happened
+            return _interrupted(e)
+        print(f"ulscal: error: cannot read or write a file: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except BaseException as e:                       # noqa: BLE001 — re-raised unless it is an interrupt
+        if not isinstance(e, KeyboardInterrupt) and not _received:
+            raise
+        return _interrupted(e)
+
+
+def _interrupted(e: BaseException) -> int:
+    """One line and 130 (SIGINT) or 143 (SIGTERM), for an interrupt or what a signal turned into."""
+    import signal
+
+    terminated = isinstance(e, Terminated) or _received[:1] == [signal.SIGTERM]
+    print(f"ulscal: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
+    return 128 + (15 if terminated else 2)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -6,6 +6,9 @@ import argparse
 import json
 import sys
 
+from ulscal.cli.validate import (COUNT, FINITE, NONNEG, POSITIVE, SEED, TCP_PORT, Number, PathArg, Text,
+                                 angle_pair, check_port)
+
 CAPTURE_HELP = """\
 Capture beams from a Tritech SeaNet imaging head (Micron, MiniKing, SeaKing …) over a serial port
 into an .msisraw file: every byte read and written is recorded with the computer's clock as it
@@ -31,42 +34,39 @@ from a recording played back (--recording: the beam nearest in angle to each pin
 from the MSIS simulator (--scene/--preset). Stop it with Ctrl-C or SIGTERM."""
 
 
-def _sector(text):
-    try:
-        a, b = (float(v) for v in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--sector must be LEFT:RIGHT in degrees from ahead, e.g. --sector=-45:45 "
-                                         f"(with '=': the value starts with a minus); got {text!r}")
-    return a, b
-
-
 def add_msis_capture_parser(ss) -> None:
     p = ss.add_parser("capture", help="capture beams from a SeaNet head over a serial port (.msisraw)",
                       description=CAPTURE_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--port", required=True, help="serial device (/dev/ttyUSB0), pyserial URL (socket://host:port) "
-                                                 "or 'sim' (the emulated head)")
-    p.add_argument("--baud", type=int, default=115200, help="line rate (default: %(default)s)")
-    p.add_argument("--range-m", type=float, required=True, help="range setting, m")
-    p.add_argument("--step-deg", type=float, default=0.9, help="step between pings, degrees: a multiple of 0.05625° "
-                                                               "(1/16 gradian; default: %(default)s)")
-    p.add_argument("--bins", type=int, default=200, help="bins per beam (default: %(default)s)")
+    p.add_argument("--port", required=True, type=PathArg("port"),
+                   help="serial device (/dev/ttyUSB0), pyserial URL (socket://host:port) "
+                        "or 'sim' (the emulated head)")
+    p.add_argument("--baud", type=Number(int, 50, 20_000_000), default=115200, help="line rate (default: %(default)s)")
+    p.add_argument("--range-m", type=Number(float, 0.1, 1000.0), required=True, help="range setting, 0.1..1000 m")
+    p.add_argument("--step-deg", type=POSITIVE, default=0.9,
+                   help="step between pings, degrees: a multiple of 0.05625° (1/16 gradian; default: %(default)s)")
+    p.add_argument("--bins", type=Number(int, 1, 4000), default=200,
+                   help="bins per beam, 1..4000 (default: %(default)s)")
     p.add_argument("--bits", type=int, choices=(4, 8), default=8, help="sample depth (default: %(default)s)")
-    p.add_argument("--sector", type=_sector, default=None, metavar="LEFT:RIGHT",
+    p.add_argument("--sector", type=angle_pair("LEFT:RIGHT in degrees from ahead, e.g. --sector=-45:45 (with '=': "
+                                               "the value starts with a minus)"), default=None, metavar="LEFT:RIGHT",
                    help="sector scan between these bearings, degrees from ahead, e.g. --sector=-45:45 (write it "
                         "with '=') (default: continuous)")
-    p.add_argument("--gain", type=int, default=84, help="initial gain 0..210 (default: %(default)s)")
+    p.add_argument("--gain", type=Number(int, 0, 210), default=84, help="initial gain 0..210 (default: %(default)s)")
     stop = p.add_argument_group("when to stop (the first reached; default: --revolutions 1)")
-    stop.add_argument("--beams", type=int, default=None, help="this many beams")
-    stop.add_argument("--revolutions", type=float, default=None, help="this many turns of head travel")
-    stop.add_argument("--duration-s", type=float, default=None, help="this long")
-    p.add_argument("--out", required=True, metavar="REC.msisraw", help="capture file (resumed if it exists)")
-    p.add_argument("--temperature-c", type=float, default=None, help="water temperature, °C (recorded; sets ranges)")
-    p.add_argument("--salinity-psu", type=float, default=35.0, help="salinity, PSU (default: %(default)s)")
-    p.add_argument("--depth-m", type=float, default=0.0, help="sonar depth, m (default: %(default)s)")
+    stop.add_argument("--beams", type=COUNT, default=None, help="this many beams")
+    stop.add_argument("--revolutions", type=POSITIVE, default=None, help="this many turns of head travel")
+    stop.add_argument("--duration-s", type=POSITIVE, default=None, help="this long")
+    p.add_argument("--out", required=True, metavar="REC.msisraw", type=PathArg("out-file"),
+                   help="capture file (resumed if it exists)")
+    p.add_argument("--temperature-c", type=FINITE, default=None, help="water temperature, °C (recorded; sets ranges)")
+    p.add_argument("--salinity-psu", type=NONNEG, default=35.0, help="salinity, PSU (default: %(default)s)")
+    p.add_argument("--depth-m", type=Number(float, 0.0, 11000.0), default=0.0,
+                   help="sonar depth, 0..11000 m (default: %(default)s)")
     p.add_argument("--mounting", choices=("upright", "inverted"), default=None, help="how the head is mounted")
-    p.add_argument("--sim-recording", default=None, metavar="REC",
+    p.add_argument("--sim-recording", default=None, metavar="REC", type=PathArg("in-any", "recording"),
                    help="--port sim: play this recording back instead of the simulator")
-    p.add_argument("--sim-scene", default="basin", help="--port sim: the simulator's scene (default: %(default)s)")
+    p.add_argument("--sim-scene", default="basin", type=PathArg("name-or-file", "scene file"),
+                   help="--port sim: the simulator's scene (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run_capture_cmd)
@@ -78,12 +78,6 @@ def run_capture_cmd(args) -> int:
     from ulscal.msis.beams import MsisError
     from ulscal.msis.capture import CaptureSettings, HeadStoppedError, run_capture
 
-    for name in ("beams", "revolutions", "duration_s"):
-        v = getattr(args, name)
-        if v is not None and not v > 0:
-            raise MsisError(f"--{name.replace('_', '-')} must be positive, got {v}")
-    if not 1 <= args.bins <= 4000:
-        raise MsisError(f"--bins {args.bins}: 1..4000")
     if args.beams is None and args.revolutions is None and args.duration_s is None:
         args.revolutions = 1.0
     settings = CaptureSettings(range_m=args.range_m, step_deg=args.step_deg, n_bins=args.bins, sector_deg=args.sector,
@@ -98,18 +92,20 @@ def run_capture_cmd(args) -> int:
         c = float(sound_speed(args.temperature_c, args.salinity_psu, args.depth_m))
         water = {"temperature_c": args.temperature_c, "salinity_psu": args.salinity_psu, "depth_m": args.depth_m,
                  "sound_speed_m_s": c, "model": "teos10"}
+    check_port(args.port)
     em = None
     port = args.port
     if port == "sim":
         em = _start_sim_head(args.sim_recording, pace=False, scene=args.sim_scene)
         port = em.port
     bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=args.beams, unit="beam", desc="capture", file=sys.stderr)
+    def progress(n):                        # the bar from the first beam on: a refusal stays one line
+        nonlocal bar
+        if bar is None and not args.no_progress:
+            from tqdm import tqdm
 
-    def progress(n):
+            bar = tqdm(total=args.beams, unit="beam", desc="capture", file=sys.stderr)
         if bar is not None:
             bar.update(n - bar.n)
 
@@ -159,17 +155,22 @@ def add_sim_msis_device_parser(sub) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
-    where.add_argument("--tcp", type=int, metavar="PORT", default=None, help="serve on this TCP port (0: any free)")
-    p.add_argument("--host", default="127.0.0.1", help="TCP address (default: %(default)s)")
-    p.add_argument("--recording", default=None, metavar="REC", help="play this recording back")
-    p.add_argument("--scene", default="basin", help="without --recording: the simulator's scene (pool, harbour, basin "
-                                                    "or a scene JSON; default: %(default)s)")
+    where.add_argument("--tcp", type=TCP_PORT, metavar="PORT", default=None,
+                       help="serve on this TCP port (0: any free)")
+    p.add_argument("--host", default="127.0.0.1", type=Text("a host name or address"),
+                   help="TCP address (default: %(default)s)")
+    p.add_argument("--recording", default=None, metavar="REC", type=PathArg("in-any", "recording"),
+                   help="play this recording back")
+    p.add_argument("--scene", default="basin", type=PathArg("name-or-file", "scene file"),
+                   help="without --recording: the simulator's scene (pool, harbour, basin "
+                        "or a scene JSON; default: %(default)s)")
     p.add_argument("--preset", default="miniking", choices=("micron", "ictineu", "miniking"),
                    help="without --recording: the simulated head (its echo model; range, bins and step follow the "
                         "mtHeadCommand received; default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="simulator seed (default: %(default)s)")
+    p.add_argument("--seed", type=SEED, default=0, help="simulator seed (default: %(default)s)")
     p.add_argument("--no-pacing", action="store_true", help="answer at once instead of at a real head's ping rate")
-    p.add_argument("--log", default=None, metavar="FILE.seanet", help="also write every byte the head sends here")
+    p.add_argument("--log", default=None, metavar="FILE.seanet", type=PathArg("out-file"),
+                   help="also write every byte the head sends here")
     p.set_defaults(func=run_sim_msis_cmd)
 
 
@@ -177,13 +178,19 @@ def run_sim_msis_cmd(args) -> int:
     import signal
     import threading
 
-    from ulscal.msis.beams import MsisError
+    from pathlib import Path
 
-    if args.tcp is not None and not 0 <= args.tcp <= 65535:
-        raise MsisError(f"--tcp {args.tcp}: a TCP port is 0..65535")
+    new_log = bool(args.log) and not Path(args.log).exists()
     log = open(args.log, "wb") if args.log else None
-    head = _start_sim_head(args.recording, pace=not args.no_pacing, tcp_port=args.tcp, host=args.host, log=log,
-                           scene=args.scene, preset=args.preset, seed=args.seed)
+    try:
+        head = _start_sim_head(args.recording, pace=not args.no_pacing, tcp_port=args.tcp, host=args.host, log=log,
+                               scene=args.scene, preset=args.preset, seed=args.seed)
+    except BaseException:
+        if log is not None:
+            log.close()
+            if new_log:
+                Path(args.log).unlink(missing_ok=True)     # a head that never ran leaves no log behind
+        raise
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -6,8 +6,12 @@ import json
 import sys
 from pathlib import Path
 
+from ulscal.cli.validate import FINITE, NONNEG, NONNEG_INT, POSITIVE, Number, PathArg, Text, number_tuple
+
 RECORDING_HELP = ("a recording: ROS1 bag (.bag), ROS2 bag folder, .msisraw capture, SeaNet byte stream "
                   "(.seanet/.bin) or beams .npz")
+#: ``X,Y,THETA_DEG``: the sonar's mounting on the vehicle → ``(x_m, y_m, theta_rad)``.
+SONAR_POSE = number_tuple(3, ",", "X,Y,THETA_DEG, e.g. 0.5,0,180", radians_last=True)
 
 
 def _bad_input(msg: str):
@@ -17,20 +21,24 @@ def _bad_input(msg: str):
 
 
 def _recording_args(p) -> None:
-    p.add_argument("recording", metavar="REC", help=RECORDING_HELP)
-    p.add_argument("--topic", default=None, help="bags: the beam topic (name or message type); default: the only "
-                   "topic whose type a mapping preset fits")
-    p.add_argument("--mapping", default=None, help="bags: field mapping preset, miniking_ros or micron_scanline "
-                   "(default: chosen by the message's fields)")
+    p.add_argument("recording", metavar="REC", type=PathArg("in-any", "recording"), help=RECORDING_HELP)
+    p.add_argument("--topic", default=None, type=Text("a topic"),
+                   help="bags: the beam topic (name or message type); default: the only "
+                        "topic whose type a mapping preset fits")
+    p.add_argument("--mapping", default=None, type=Text("a mapping preset"),
+                   help="bags: field mapping preset, miniking_ros or micron_scanline "
+                        "(default: chosen by the message's fields)")
     p.add_argument("--mounting", default=None, choices=["upright", "inverted"],
                    help="how the head is mounted: inverted (upside down) flips the sense of the bearings "
                         "(default: what the recording says — SeaNet's HdCtrl invert bit —, else upright)")
     w = p.add_argument_group("water (exact ranges: bins are re-ranged with the water's sound speed)")
-    w.add_argument("--sound-speed-m-s", type=float, default=None, help="sound speed, m/s (measured on site)")
-    w.add_argument("--temperature-c", type=float, default=None, help="water temperature, °C (sound speed from "
+    w.add_argument("--sound-speed-m-s", type=Number(float, 1300.0, 1800.0, lo_open=True, hi_open=True), default=None,
+                   help="sound speed in water, 1300–1800 m/s (measured on site)")
+    w.add_argument("--temperature-c", type=FINITE, default=None, help="water temperature, °C (sound speed from "
                    "T, S and depth)")
-    w.add_argument("--salinity-psu", type=float, default=0.0, help="salinity, PSU (default: %(default)s)")
-    w.add_argument("--depth-m", type=float, default=0.0, help="sonar depth, m (default: %(default)s)")
+    w.add_argument("--salinity-psu", type=NONNEG, default=0.0, help="salinity, PSU (default: %(default)s)")
+    w.add_argument("--depth-m", type=Number(float, 0.0, 11000.0), default=0.0,
+                   help="sonar depth, 0..11000 m (default: %(default)s)")
 
 
 def add_msis_parser(sub) -> None:
@@ -43,7 +51,7 @@ def add_msis_parser(sub) -> None:
             "captures; splits them into full turns or sector sweeps; builds polar and Cartesian acoustic "
             "images; captures from a real head over a serial port (or from the emulator)."),
     )
-    ss = p.add_subparsers(title="what to do", metavar="ACTION")
+    ss = p.add_subparsers(title="what to do", metavar="ACTION", required=True)
 
     i = ss.add_parser("info", help="beams, revolutions, settings, beam rate, time span of a recording",
                       description="Summarise a recording: beams, full 360° turns (`revolutions`), sector sweeps, "
@@ -59,23 +67,26 @@ def add_msis_parser(sub) -> None:
                                   "or an angular window; with --poses the beams are motion-compensated into the "
                                   "frame of the sonar at the scan's central time.")
     _recording_args(m)
-    m.add_argument("--out", required=True, help="PNG to write")
-    m.add_argument("--scan", type=int, default=None, metavar="K",
+    m.add_argument("--out", required=True, type=PathArg("out-file"), help="PNG to write")
+    m.add_argument("--scan", type=NONNEG_INT, default=None, metavar="K",
                    help="which scan: the K-th full turn (continuous) or sweep (sector), from 0 (default: the first "
                         "full turn of a continuous recording, all sweeps of a sector one)")
     m.add_argument("--all", action="store_true", help="all beams of the recording at once instead of one scan")
-    m.add_argument("--poses", default=None, metavar="POSES.csv",
+    m.add_argument("--poses", default=None, metavar="POSES.csv", type=PathArg("in-file", "pose file"),
                    help="vehicle poses time_s,x_m,y_m,theta_rad on the recording's clock, for motion compensation")
-    m.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,THETA_DEG",
+    m.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,THETA_DEG", type=SONAR_POSE,
                    help="mounting of the sonar on the vehicle: x, y in m, yaw in degrees (default: %(default)s)")
-    m.add_argument("--resolution-m", type=float, default=None, help="pixel size, m (default: the bin length)")
+    m.add_argument("--resolution-m", type=POSITIVE, default=None, help="pixel size, m (default: the bin length)")
     m.add_argument("--fill", default="window", choices=["nearest", "window"],
                    help="gap filling between beams (default: %(default)s)")
-    m.add_argument("--window-deg", type=float, default=None, help="angular window, degrees (default: 3 beam steps)")
+    m.add_argument("--window-deg", type=Number(float, 0.0, 360.0, lo_open=True), default=None,
+                   help="angular window, degrees (default: 3 beam steps)")
     m.add_argument("--levels-db", default=None, metavar="NOISE,OBJECT",
+                   type=number_tuple(2, ",", "NOISE,OBJECT in dB, e.g. 13,22"),
                    help="amplitude levels to mark, dB (default: from the data: the 75th and 95th percentiles "
                         "of the bins beyond 2 m); e.g. 13,22 for seed 000's thresholds")
-    m.add_argument("--save-beams", default=None, metavar="BEAMS.npz", help="also save the beams read, as .npz")
+    m.add_argument("--save-beams", default=None, metavar="BEAMS.npz", type=PathArg("out-file"),
+                   help="also save the beams read, as .npz")
     m.set_defaults(func=run_image)
     add_capture_parser(ss)
     from ulscal.cli.msis_match_cmd import add_msis_match_parsers
@@ -96,11 +107,8 @@ def add_capture_parser(ss) -> None:
 def _sound_speed(args):
     from ulscal.errors import UlscalError
 
-    if args.sound_speed_m_s is not None:
-        c = float(args.sound_speed_m_s)
-        if not 1300.0 < c < 1800.0:
-            raise _bad_input(f"--sound-speed-m-s {c} is not a sound speed in water (1300–1800 m/s)")
-        return c, "given"
+    if args.sound_speed_m_s is not None:                  # 1300–1800 m/s (its argparse type)
+        return float(args.sound_speed_m_s), "given"
     if args.temperature_c is None:
         return None, "nominal"
     from ulscal.optics.water import Water
@@ -110,6 +118,17 @@ def _sound_speed(args):
         return float(w.sound_speed_m_s()), "water"
     except UlscalError as e:
         raise _bad_input(str(e)) from None
+
+
+def read_poses(path):
+    """The --poses file (`ulscal.msis.poses.read_poses_csv`), or None without one."""
+    if not path:
+        return None
+    from ulscal.cli.validate import reading
+    from ulscal.msis.poses import read_poses_csv
+
+    with reading("--poses", path, "pose file"):
+        return read_poses_csv(path)
 
 
 def _open(args):
@@ -147,24 +166,6 @@ def _values(v) -> str:
     return "/".join(x if isinstance(x, str) else f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"
 
 
-def _parse_levels(text):
-    try:
-        a, b = (float(x) for x in text.split(","))
-    except ValueError:
-        raise _bad_input(f"--levels-db must be NOISE,OBJECT in dB, e.g. 13,22; got {text!r}") from None
-    return a, b
-
-
-def _parse_sonar_pose(text):
-    import math
-
-    try:
-        x, y, t = (float(v) for v in text.split(","))
-    except ValueError:
-        raise _bad_input(f"--sonar-pose must be X,Y,THETA_DEG, e.g. 0.5,0,180; got {text!r}") from None
-    return (x, y, math.radians(t))
-
-
 def run_image(args) -> int:
     from ulscal.io.files import refuse_overwriting_inputs
     from ulscal.msis.beams import split_revolutions
@@ -180,15 +181,8 @@ def run_image(args) -> int:
         raise _bad_input(f"--out {out} is a folder; give a .png file name")
     inputs = [("the recording", args.recording), ("the pose file", args.poses)]
     refuse_overwriting_inputs([(f"--out {out}", out), (f"--save-beams {args.save_beams}", args.save_beams)], inputs)
-    levels = _parse_levels(args.levels_db) if args.levels_db else None
-    x_vs = _parse_sonar_pose(args.sonar_pose)
-    if args.resolution_m is not None and not args.resolution_m > 0:
-        raise _bad_input("--resolution-m must be positive")
-    poses = None
-    if args.poses:
-        from ulscal.msis.poses import read_poses_csv
-
-        poses = read_poses_csv(args.poses)
+    levels, x_vs = args.levels_db, args.sonar_pose          # parsed and checked by their argparse types
+    poses = read_poses(args.poses)
     beams = _open(args)
     rev = split_revolutions(beams)
     if args.all or len(rev) == 0 or (args.scan is None and rev.mode == "sector"):

@@ -18,7 +18,8 @@ OUTPUTS = ("corners.json", "corners.png", "corners.html")
 
 def add_msis_corners_parser(ss) -> None:
     """Register ``corners`` under ``ulscal msis``."""
-    from ulscal.cli.msis_cmd import _recording_args
+    from ulscal.cli.msis_cmd import SONAR_POSE, _recording_args
+    from ulscal.cli.validate import NONNEG_INT, PathArg
 
     c = ss.add_parser(
         "corners", help="corner features (70–120°) of every revolution, matched across revolutions",
@@ -26,18 +27,18 @@ def add_msis_corners_parser(ss) -> None:
         "and the corners are in the sonar frame; with them, every beam is placed at its ping time and the corners "
         "are in the world frame. A revolution with no corner says why (in the JSON and on stderr).")
     _recording_args(c)
-    c.add_argument("--poses", default=None, metavar="POSES.csv",
+    c.add_argument("--poses", default=None, metavar="POSES.csv", type=PathArg("in-file", "pose file"),
                    help="vehicle poses time_s,x_m,y_m,theta_rad on the recording's clock (motion compensation)")
-    c.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,DEG",
+    c.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,DEG", type=SONAR_POSE,
                    help="mounting of the sonar on the vehicle: x, y in m, yaw in degrees (default: %(default)s)")
     c.add_argument("--preset", default="adaptive", choices=["adaptive", "paper"],
                    help="adaptive: thresholds from the data, despiking, refined detector; paper: seed 000 as "
                         "published (13/22 dB, 2 m gate, highest return, the literal detector) (default: %(default)s)")
     which = c.add_mutually_exclusive_group()
-    which.add_argument("--revolution", type=int, default=None, metavar="K",
+    which.add_argument("--revolution", type=NONNEG_INT, default=None, metavar="K",
                        help="only the K-th full turn (sector scans: sweep), from 0 (default: every full turn)")
     which.add_argument("--all", action="store_true", help="every scan, the partial first/last ones included")
-    c.add_argument("--out", required=True, metavar="DIR",
+    c.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
                    help="output folder for corners.json, corners.png, corners.html (created if missing)")
     c.add_argument("--force", action="store_true", help="replace the corner files of an earlier run in --out")
     c.add_argument("--json", action="store_true", help="print the JSON document on stdout")
@@ -51,10 +52,8 @@ def _bad_input(msg: str):
 
 
 def run_corners_cmd(args) -> int:
-    from ulscal.cli.msis_cmd import _open, _parse_sonar_pose
-    from ulscal.io.files import atomic_write_text, refuse_overwriting_inputs, to_plain
-    from ulscal.msis.corners import run_corners
-    from ulscal.msis.corners_report import corners_document, corners_html, save_corners_png
+    from ulscal.cli.validate import removing_new_folder_on_failure
+    from ulscal.io.files import refuse_overwriting_inputs
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -66,17 +65,26 @@ def run_corners_cmd(args) -> int:
                          "or another --out (nothing was written)")
     refuse_overwriting_inputs([(f"--out {out}", out, OUTPUTS)],
                               [("the recording", args.recording), ("the pose file", args.poses)])
-    x_vs = _parse_sonar_pose(args.sonar_pose)
-    poses = None
-    if args.poses:
-        from ulscal.msis.poses import read_poses_csv
+    with removing_new_folder_on_failure(out):            # a failed or interrupted run leaves no folder
+        return _corners(args, out)
 
-        poses = read_poses_csv(args.poses)
+
+def _corners(args, out: Path) -> int:
+    from ulscal.cli.msis_cmd import _open, read_poses
+    from ulscal.cli.validate import naming
+    from ulscal.msis.poses import PoseCoverageError
+    from ulscal.io.files import atomic_write_text, to_plain
+    from ulscal.msis.corners import run_corners
+    from ulscal.msis.corners_report import corners_document, corners_html, save_corners_png
+
+    x_vs = args.sonar_pose                       # (x_m, y_m, theta_rad), checked by its argparse type
+    poses = read_poses(args.poses)
     beams = _open(args)
     if len(beams) == 0:
         raise _bad_input(f"{args.recording}: the recording has no beams")
     scans = "all" if args.all else ("full" if args.revolution is None else int(args.revolution))
-    run = run_corners(beams, args.preset, poses=poses, x_vehicle_sonar=x_vs, scans=scans)
+    with naming(f"--poses {args.poses}", PoseCoverageError):
+        run = run_corners(beams, args.preset, poses=poses, x_vehicle_sonar=x_vs, scans=scans)
     doc = to_plain(corners_document(run, recording=str(args.recording),
                                     extra={"sonar_pose": {"x_m": x_vs[0], "y_m": x_vs[1], "theta_rad": x_vs[2]},
                                            "poses": str(args.poses) if args.poses else None}), nonfinite="null")

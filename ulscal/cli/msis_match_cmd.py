@@ -30,6 +30,7 @@ LOCALIZE_FILES = ("localization.json", "localization.csv", "localization.png")
 def add_msis_match_parsers(ss) -> None:
     """Register ``match`` and ``localize`` under ``ulscal msis``."""
     from ulscal.cli.msis_cmd import _recording_args
+    from ulscal.cli.validate import SEED, Number, PathArg, Spec
 
     doc = (__doc__ or "").split("\n\n", 1)[1]
     m = ss.add_parser("match", help="scan matching between revolutions on the acoustic likelihood field (seed 001)",
@@ -37,12 +38,14 @@ def add_msis_match_parsers(ss) -> None:
     _recording_args(m)
     _nav_args(m)
     m.add_argument("--pairs", default="consecutive", metavar="WHICH",
+                   type=Spec("consecutive, multi or I:J,I:J", _pairs_syntax, keep_text=True),
                    help="revolution pairs: consecutive (i, i+1), multi (gaps of 1, 2 and 4 revolutions), or any "
                         "pairs i ≠ j as a list I:J,I:J (default: %(default)s)")
     m.add_argument("--method", default="acoustic", choices=["acoustic", "sog", "ndt", "icp_point", "icp_line"],
                    help="acoustic likelihood field (seed 001), or a baseline on the range scans (default: %(default)s)")
     m.add_argument("--no-png", action="store_true", help="do not draw the score surfaces")
-    m.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    m.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
+                   help="output folder (created if missing)")
     m.add_argument("--force", action="store_true", help="replace the files of an earlier run in --out")
     m.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     m.set_defaults(func=run_match)
@@ -51,24 +54,30 @@ def add_msis_match_parsers(ss) -> None:
                        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     _recording_args(lo)
     _nav_args(lo)
-    lo.add_argument("--map", required=True, metavar="MAP.npz", help="a map written by `ulscal msis match` (map.npz)")
-    lo.add_argument("--particles", type=int, default=40000, help="particles of the uniform start (default: %(default)s)")
-    lo.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    lo.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    lo.add_argument("--map", required=True, metavar="MAP.npz", type=PathArg("in-file", "map"),
+                    help="a map written by `ulscal msis match` (map.npz)")
+    lo.add_argument("--particles", type=Number(int, 100, 10**6), default=40000,
+                    help="particles of the uniform start, 100..10⁶ (default: %(default)s)")
+    lo.add_argument("--seed", type=SEED, default=0, help="random seed (default: %(default)s)")
+    lo.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
+                    help="output folder (created if missing)")
     lo.add_argument("--force", action="store_true", help="replace the files of an earlier run in --out")
     lo.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     lo.set_defaults(func=run_localize)
 
 
 def _nav_args(p) -> None:
-    p.add_argument("--nav", default=None, metavar="NAV.csv",
+    from ulscal.cli.msis_cmd import SONAR_POSE
+    from ulscal.cli.validate import POSITIVE, PathArg
+
+    p.add_argument("--nav", default=None, metavar="NAV.csv", type=PathArg("in-file", "navigation file"),
                    help="navigation on the recording's clock: a DVL/compass log time_s,u_m_s,v_m_s,heading_rad (fused "
                         "by the EKF) or poses time_s,x_m,y_m,theta_rad[,var_x,var_y,var_theta] (default: static)")
-    p.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,DEG",
+    p.add_argument("--sonar-pose", default="0,0,0", metavar="X,Y,DEG", type=SONAR_POSE,
                    help="mounting of the sonar on the vehicle: x, y in m, yaw in degrees (default: %(default)s)")
     p.add_argument("--fill", default="window", choices=["nearest", "window"],
                    help="gap filling of the acoustic images (default: %(default)s)")
-    p.add_argument("--resolution-m", type=float, default=None,
+    p.add_argument("--resolution-m", type=POSITIVE, default=None,
                    help="pixel size of the fields, m (default: the bin length, at least 0.15 m)")
 
 
@@ -94,19 +103,33 @@ def _prepare_out(args, names) -> Path:
 
 
 def _histories(args, min_revolutions: int):
-    from ulscal.cli.msis_cmd import _open, _parse_sonar_pose
+    from ulscal.cli.msis_cmd import _open
+    from ulscal.cli.validate import naming, reading
     from ulscal.msis.dead_reckoning import read_nav_csv, static_track
     from ulscal.msis.likelihood import FieldParams, Histories
+    from ulscal.msis.poses import PoseCoverageError
 
-    if args.resolution_m is not None and not args.resolution_m > 0:
-        raise _bad_input("--resolution-m must be positive")
-    x_vs = _parse_sonar_pose(args.sonar_pose)
-    track = read_nav_csv(args.nav) if args.nav else None
+    x_vs = args.sonar_pose                       # (x_m, y_m, theta_rad), checked by its argparse type
+    track = None
+    if args.nav:
+        with reading("--nav", args.nav, "navigation file"):
+            track = read_nav_csv(args.nav)
     beams = _open(args)
     if track is None:
         track = static_track(beams.time_s[0], beams.time_s[-1]) if len(beams) else static_track(0.0, 1.0)
     params = FieldParams(fill=args.fill, resolution_m=args.resolution_m)
-    return Histories(beams, track, x_vehicle_sonar=x_vs, params=params, min_revolutions=min_revolutions)
+    with naming(f"--nav {args.nav}" if args.nav else "the recording", PoseCoverageError):
+        return Histories(beams, track, x_vehicle_sonar=x_vs, params=params, min_revolutions=min_revolutions)
+
+
+def _pairs_syntax(text: str) -> str:
+    """``--pairs`` is consecutive, multi or I:J,I:J with integers I ≠ J ≥ 0 (ValueError if not)."""
+    if text not in ("consecutive", "multi"):
+        for part in text.split(","):
+            a, b = (int(v) for v in part.split(":"))
+            if a == b or min(a, b) < 0:
+                raise ValueError(text)
+    return text
 
 
 def _pairs(text: str, n: int) -> list[tuple[int, int]]:
@@ -129,11 +152,18 @@ def _pairs(text: str, n: int) -> list[tuple[int, int]]:
 
 
 def run_match(args) -> int:
+    from ulscal.cli.validate import removing_new_folder_on_failure
+
+    out = _prepare_out(args, MATCH_FILES)
+    with removing_new_folder_on_failure(out):            # a failed or interrupted run leaves no folder
+        return _match(args, out)
+
+
+def _match(args, out: Path) -> int:
     from ulscal.io.files import atomic_write_text, to_plain
     from ulscal.msis.matching import correct_trajectory, match_pair, mosaic, save_match_png, score_surface
     from ulscal.msis.poses import write_poses_csv
 
-    out = _prepare_out(args, MATCH_FILES)
     hist = _histories(args, 2)
     pairs = _pairs(args.pairs, len(hist))
     out.mkdir(parents=True, exist_ok=True)
@@ -171,13 +201,18 @@ def run_match(args) -> int:
 
 
 def run_localize(args) -> int:
+    from ulscal.cli.validate import removing_new_folder_on_failure
+
+    out = _prepare_out(args, LOCALIZE_FILES)
+    with removing_new_folder_on_failure(out):
+        return _localize(args, out)
+
+
+def _localize(args, out: Path) -> int:
     from ulscal.io.files import atomic_write_text, to_plain
     from ulscal.msis.likelihood import LikelihoodField
     from ulscal.msis.matching import MclParams, monte_carlo_localisation, save_localization_png
 
-    if args.particles < 100:
-        raise _bad_input(f"--particles must be at least 100, got {args.particles}")
-    out = _prepare_out(args, LOCALIZE_FILES)
     fmap = LikelihoodField.load(args.map)
     hist = _histories(args, 1)
     res = monte_carlo_localisation(fmap.pyramid(hist.params.levels_m), hist,

@@ -24,16 +24,20 @@ overwrite the scan, its metadata or the jig model)."""
 def add_report_parser(sub) -> None:
     import argparse
 
+    from ulscal.cli.validate import SEED, PathArg
+
     p = sub.add_parser("report", help="test-jig measurement report of a scan (HTML + JSON + plots)",
                        description=REPORT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scan", metavar="SCAN", help="the scan cloud: .ply, .e57 or .las (body frame, m)")
-    p.add_argument("--jig", required=True, metavar="JIG",
+    p.add_argument("scan", metavar="SCAN", type=PathArg("in-file", "cloud file"),
+                   help="the scan cloud: .ply, .e57 or .las (body frame, m)")
+    p.add_argument("--jig", required=True, metavar="JIG", type=PathArg("name-or-file", "jig model"),
                    help="jig model: a built-in name (e.g. test_jig) or a JSON file in jig_models/")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
-    p.add_argument("--meta", metavar="FILE", help="metadata file (default: the cloud's <cloud>.meta.json sidecar)")
+    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"), help="output folder (created)")
+    p.add_argument("--meta", metavar="FILE", type=PathArg("in-file", "metadata file", json=True),
+                   help="metadata file (default: the cloud's <cloud>.meta.json sidecar)")
     p.add_argument("--coarse", choices=("auto", "mount", "fpfh"), default="auto",
                    help="coarse registration: mounting pose with FPFH fallback (auto), mount only, FPFH only")
-    p.add_argument("--seed", type=int, default=0, help="seed of the registration's subsamples (default: %(default)s)")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of the registration's subsamples (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print the report JSON instead of the table")
     p.set_defaults(func=run_report_cmd)
 

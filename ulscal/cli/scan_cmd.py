@@ -7,6 +7,9 @@ import json
 import re
 import sys
 
+from ulscal.cli.validate import (FINITE, NONNEG, POSITIVE, SEED, TCP_PORT, ANGLE_STEP, Number, PathArg, Spec,
+                                 Text, angle_pair, check_port)
+
 SCAN_HELP = """\
 Capture a scan: connect to the scanner (identify, protocol version, the calibration's serial
 number must be the device's), home the head if needed, scan the sector and write every profile
@@ -25,7 +28,7 @@ built-in virtual scanner (see --sim-*; the calibration must be of the simulated 
 
 Sector angles are head angles in degrees: --sector=-85:85 (or --sector -85:85).
 Exit code 0: complete (and converted); 1: ended with profiles missing (resumable); 2: error;
-130: interrupted (resumable)."""
+130 / 143: interrupted by Ctrl-C / SIGTERM (resumable)."""
 
 SIM_DEVICE_HELP = """\
 Serve the virtual scanner over the wire protocol until killed (Ctrl-C / SIGTERM): a firmware
@@ -42,50 +45,34 @@ tests; its cloud is not a scene). Both are deterministic per seed, step and dire
 _NEG_ARG = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+:-?[\d.]+$")
 
 
-def _sector(text: str):
-    import argparse
-
-    m = re.fullmatch(r"\s*(-?[\d.]+(?:[eE][-+]?\d+)?)\s*:\s*(-?[\d.]+(?:[eE][-+]?\d+)?)\s*", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"expected START:END in degrees, e.g. -85:85; got {text!r}")
-    return float(m.group(1)), float(m.group(2))
-
-
 def _add_sim_options(p) -> None:
     g = p.add_argument_group("virtual scanner (ulscal sim-device, ulscal scan --port sim)")
-    g.add_argument("--sim-device", dest="sim_device", default="uls100",
+    g.add_argument("--sim-device", dest="sim_device", default="uls100", type=PathArg("name-or-file", "device profile"),
                    help="device profile of the simulated scanner (default: %(default)s)")
-    g.add_argument("--sim-scene", dest="sim_scene", default="test_jig",
+    g.add_argument("--sim-scene", dest="sim_scene", default="test_jig", type=PathArg("name-or-file", "scene"),
                    help="jig model name/path or wall:DISTANCE_M[:YAW_DEG] (default: %(default)s)")
     g.add_argument("--sim-source", dest="sim_source", choices=("rendered", "synthetic"), default="rendered",
                    help="rendered frames + onboard detection, or fast synthetic stripes (default: %(default)s)")
-    g.add_argument("--sim-seed", dest="sim_seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    g.add_argument("--sim-seed", dest="sim_seed", type=SEED, default=0, help="noise seed (default: %(default)s)")
     g.add_argument("--sim-water-type", dest="sim_water_type", default="clear",
                    choices=("clear", "coastal", "harbour", "pure"), help="optical water type (default: %(default)s)")
     g.add_argument("--sim-fault", dest="sim_fault", action="append", default=[], metavar="SPEC",
+                   type=Spec("a fault spec"),
                    help="inject a fault (repeatable; see `ulscal sim-device --help`)")
-    g.add_argument("--sim-held", dest="sim_held", type=int, default=2048,
+    g.add_argument("--sim-held", dest="sim_held", type=Number(int, 1, 10**6), default=2048,
                    help="hold buffer of the simulated device, profiles (default: %(default)s)")
-    g.add_argument("--sim-motion-steps-per-s", dest="sim_motion", type=float, default=None,
+    g.add_argument("--sim-motion-steps-per-s", dest="sim_motion", type=POSITIVE, default=None,
                    help="head speed of the simulated device, motor steps/s (default: the device profile's)")
-    g.add_argument("--sim-render-workers", dest="sim_render_workers", type=_workers_arg, default=1, metavar="N|auto",
+    g.add_argument("--sim-render-workers", dest="sim_render_workers", type=WORKERS, default=1, metavar="N|auto",
                    help="processes rendering the simulated device's frames ahead (auto: one per core; "
                         "the profiles are the same; default: %(default)s)")
 
 
-def _workers_arg(text: str):
-    """``N`` (≥ 1) or ``auto`` (one per core: `ulscal.sim.parallel.worker_count`)."""
-    import argparse
-
-    if text.strip().lower() == "auto":
-        return None
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto'; got {text!r}")
-    return n
+#: ``N`` (≥ 1) or ``auto`` (one per core: `ulscal.sim.parallel.worker_count`).
+WORKERS = Number(int, 1, 1024, words=("auto",))
+#: A line rate, bit/s (the emulator takes the protocol's rates only: checked when it is built).
+BAUD = Number(int, 50, 20_000_000)
+ADDRESS = Number(int, 1, 247)
 
 
 def add_scan_parser(sub) -> None:
@@ -96,32 +83,36 @@ def add_scan_parser(sub) -> None:
                        description=SCAN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEG_ARG         # lets `--sector -85:85` through as a value
-    p.add_argument("--port", required=True, help="serial device, pyserial URL, or `sim`")
+    p.add_argument("--port", required=True, type=PathArg("port"), help="serial device, pyserial URL, or `sim`")
     p.add_argument("--cal", "--calibration", dest="calibration", required=True, metavar="FILE",
+                   type=PathArg("in-file", "calibration file", json=True),
                    help="calibration file of the scanner (JSON); --calibration is the same option")
-    p.add_argument("--sector", required=True, type=_sector, metavar="A:B", help="first and last head angle, degrees")
-    p.add_argument("--step-deg", required=True, type=float, help="head angle between profiles, degrees (rounded to "
-                                                                   "whole motor steps)")
-    p.add_argument("--water-temp-c", "--temperature-c", dest="water_temp_c", type=float, default=10.0,
+    p.add_argument("--sector", required=True, type=angle_pair("START:END in degrees, e.g. -85:85"), metavar="A:B",
+                   help="first and last head angle, degrees")
+    p.add_argument("--step-deg", required=True, type=ANGLE_STEP, help="head angle between profiles, degrees (at "
+                                                                        "least one motor step; rounded to whole ones)")
+    p.add_argument("--water-temp-c", "--temperature-c", dest="water_temp_c", type=FINITE, default=10.0,
                    help="water temperature, °C (default: %(default)s)")
-    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
-    p.add_argument("--out", required=True, metavar="FILE", help="raw capture to write or resume (.ulsraw)")
-    p.add_argument("--baud", type=int, default=115200, help="line rate, bit/s (default: %(default)s)")
-    p.add_argument("--address", type=int, default=1, help="device address 1..247 (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=NONNEG, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
+                   help="raw capture to write or resume (.ulsraw)")
+    p.add_argument("--baud", type=BAUD, default=115200, help="line rate, bit/s (default: %(default)s)")
+    p.add_argument("--address", type=ADDRESS, default=1, help="device address 1..247 (default: %(default)s)")
     p.add_argument("--rs485", action="store_true", help="kernel RS-485 mode (the driver switches the transmitter)")
-    p.add_argument("--timeout-s", type=float, default=None,
+    p.add_argument("--timeout-s", type=Number(float, 0.0, 3600.0, lo_open=True), default=None,
                    help="fixed reply timeout per attempt, s (default: from the protocol's timing rules)")
     p.add_argument("--fsync", choices=("every", "interval", "never"), default="interval",
                    help="capture durability: fsync every record, every 64 records / 1 s, or at close "
                         "(default: %(default)s)")
-    p.add_argument("--exposure-us", type=int, default=None, help="set the device's exposure, µs")
-    p.add_argument("--threshold-dn", type=int, default=None, help="set the onboard detector's threshold, DN")
-    p.add_argument("--gain-db", type=float, default=None, help="set the sensor gain, dB")
-    p.add_argument("--laser-power-pct", type=int, default=None, help="set the laser power, %%")
-    p.add_argument("--reconnect-timeout-s", type=float, default=60.0,
+    p.add_argument("--exposure-us", type=Number(int, 1, 2**32 - 1), default=None, help="set the device's exposure, µs")
+    p.add_argument("--threshold-dn", type=Number(int, 1, 65535), default=None,
+                   help="set the onboard detector's threshold, DN (1..65535)")
+    p.add_argument("--gain-db", type=Number(float, 0.0, 100.0), default=None, help="set the sensor gain, dB")
+    p.add_argument("--laser-power-pct", type=Number(int, 0, 100), default=None, help="set the laser power, 0..100 %%")
+    p.add_argument("--reconnect-timeout-s", type=Number(float, 0.0, 86400.0), default=60.0,
                    help="how long to keep re-establishing a lost link, s (default: %(default)s)")
     p.add_argument("--no-convert", action="store_true", help="do not convert the capture to a cloud at the end")
-    p.add_argument("--cloud", metavar="FILE", default=None,
+    p.add_argument("--cloud", metavar="FILE", default=None, type=PathArg("out-file"),
                    help="cloud to write at the end: .ply, .e57 or .las (default: the capture's name with .ply)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the session summary as JSON")
@@ -140,31 +131,37 @@ def add_sim_device_parser(sub) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
-    where.add_argument("--tcp", type=int, metavar="PORT", default=None, help="serve on this TCP port (0: any free)")
-    p.add_argument("--host", default="127.0.0.1", help="TCP address to listen on (default: %(default)s)")
-    p.add_argument("--device", default="uls100", help="device profile (default: %(default)s)")
-    p.add_argument("--scene", default="test_jig",
+    where.add_argument("--tcp", type=TCP_PORT, metavar="PORT", default=None,
+                       help="serve on this TCP port (0: any free)")
+    p.add_argument("--host", default="127.0.0.1", type=Text("a host name or address"),
+                   help="TCP address to listen on (default: %(default)s)")
+    p.add_argument("--device", default="uls100", type=PathArg("name-or-file", "device profile"),
+                   help="device profile (default: %(default)s)")
+    p.add_argument("--scene", default="test_jig", type=PathArg("name-or-file", "scene"),
                    help="jig model name/path or wall:DISTANCE_M[:YAW_DEG] (default: %(default)s)")
     p.add_argument("--source", choices=("rendered", "synthetic"), default="rendered",
                    help="what the head sees (default: %(default)s)")
-    p.add_argument("--baud", type=int, default=115200, help="line rate the device paces its bytes at (default: "
-                                                            "%(default)s)")
+    p.add_argument("--baud", type=BAUD, default=115200, help="line rate the device paces its bytes at, one of the "
+                                                             "protocol's (default: %(default)s)")
     p.add_argument("--no-pacing", action="store_true", help="send as fast as the link takes bytes")
-    p.add_argument("--address", type=int, default=1, help="device address (default: %(default)s)")
-    p.add_argument("--serial-number", default=None, help="override the device's serial number")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
-    p.add_argument("--temperature-c", type=float, default=10.0, help="water temperature, °C (default: %(default)s)")
-    p.add_argument("--salinity-psu", type=float, default=35.0, help="water salinity, PSU (default: %(default)s)")
+    p.add_argument("--address", type=ADDRESS, default=1, help="device address (default: %(default)s)")
+    p.add_argument("--serial-number", default=None, type=Text("a serial number"),
+                   help="override the device's serial number")
+    p.add_argument("--seed", type=SEED, default=0, help="noise seed (default: %(default)s)")
+    p.add_argument("--temperature-c", type=FINITE, default=10.0, help="water temperature, °C (default: %(default)s)")
+    p.add_argument("--salinity-psu", type=NONNEG, default=35.0, help="water salinity, PSU (default: %(default)s)")
     p.add_argument("--water-type", default="clear", choices=("clear", "coastal", "harbour", "pure"),
                    help="optical water type (default: %(default)s)")
-    p.add_argument("--held", type=int, default=2048, help="hold buffer, profiles (default: %(default)s)")
-    p.add_argument("--motion-steps-per-s", type=float, default=None,
+    p.add_argument("--held", type=Number(int, 1, 10**6), default=2048,
+                   help="hold buffer, profiles (default: %(default)s)")
+    p.add_argument("--motion-steps-per-s", type=POSITIVE, default=None,
                    help="head speed, motor steps/s (default: the device profile's)")
-    p.add_argument("--frame-rate-hz", type=float, default=None, help="camera frame-rate limit (default: none)")
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC", help="inject a fault (repeatable)")
-    p.add_argument("--truth-dir", default=None, metavar="DIR",
+    p.add_argument("--frame-rate-hz", type=POSITIVE, default=None, help="camera frame-rate limit (default: none)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC", type=Spec("a fault spec"),
+                   help="inject a fault (repeatable)")
+    p.add_argument("--truth-dir", default=None, metavar="DIR", type=PathArg("out-dir"),
                    help="rendered source: write the exact ground truth of every profile to DIR/step_<s>_<±1>.npz")
-    p.add_argument("--render-workers", type=_workers_arg, default=1, metavar="N|auto",
+    p.add_argument("--render-workers", type=WORKERS, default=1, metavar="N|auto",
                    help="rendered source: processes rendering a scan line ahead (auto: one per core; the profiles "
                         "are the same; default: %(default)s)")
     p.set_defaults(func=run_sim_device_cmd)
@@ -173,15 +170,19 @@ def add_sim_device_parser(sub) -> None:
 def _n_workers(n) -> int:
     from ulscal.sim.parallel import worker_count
 
-    return worker_count() if n is None else int(n)
+    return worker_count() if n == "auto" else int(n)
 
 
 def run_sim_device_cmd(args) -> int:
     import signal
     import threading
 
+    from ulscal.cli.validate import BadArgumentError
     from ulscal.sim.serve import build_emulator
 
+    if args.baud not in _bauds():
+        raise BadArgumentError(f"--baud {args.baud}: the emulated device speaks {', '.join(map(str, _bauds()))} baud")
+    _check_scene(args.scene, args.source)
     em = build_emulator(device=args.device, scene=args.scene, source=args.source, seed=args.seed,
                         temperature_c=args.temperature_c, salinity_psu=args.salinity_psu, water_type=args.water_type,
                         baud=args.baud, pace=not args.no_pacing, address=args.address,
@@ -224,11 +225,14 @@ def run_scan_cmd(args) -> int:
                                           [("the capture --out", args.out),
                                            ("the calibration file --cal", args.calibration)],
                                           option="--cloud")
+    _check_plan(args)                          # the plan, before an emulator is started or a port opened
+    check_port(args.port)
     em = None
     port = args.port
     if port == "sim":
         from ulscal.sim.serve import build_emulator
 
+        _check_scene(args.sim_scene, args.sim_source)
         em = build_emulator(device=args.sim_device, scene=args.sim_scene, source=args.sim_source,
                             seed=args.sim_seed, temperature_c=args.water_temp_c, salinity_psu=args.salinity_psu,
                             water_type=args.sim_water_type, baud=args.baud if args.baud in _bauds() else 115200,
@@ -248,10 +252,13 @@ def run_scan_cmd(args) -> int:
     try:
         try:
             res = ScanSession(cfg, progress=not args.no_progress).run()
-        except KeyboardInterrupt:
-            print(f"ulscal scan: interrupted; the capture {args.out} is kept: run the same command to resume",
-                  file=sys.stderr)
-            return 130
+        except KeyboardInterrupt as e:
+            from ulscal.cli.main import Terminated
+
+            term = isinstance(e, Terminated)
+            print(f"ulscal scan: {'terminated (SIGTERM)' if term else 'interrupted'}; the capture {args.out} is kept: "
+                  "run the same command to resume", file=sys.stderr)
+            return 143 if term else 130
     finally:
         if em is not None:
             em.stop()
@@ -280,6 +287,27 @@ def run_scan_cmd(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=1, allow_nan=False))
     return 0
+
+
+def _check_plan(args) -> None:
+    """The calibration readable, the sector inside its head's sector and the step at least one
+    motor step (`ulscal.capture.session.plan_steps` would round a smaller one up to a step)."""
+    from ulscal.calib.calfile import read_calibration
+    from ulscal.capture.session import _kinematics, plan_steps
+    from ulscal.cli.validate import check_motor_step
+
+    kin = _kinematics(read_calibration(args.calibration))
+    plan_steps(kin, args.sector[0], args.sector[1], args.step_deg)
+    check_motor_step(args.step_deg, kin.step_deg, device=f"the calibration {args.calibration}")
+
+
+def _check_scene(spec: str, source: str) -> None:
+    """The scene is checked with the synthetic source too, which does not use it: a bad --scene is
+    refused, not ignored."""
+    if source == "synthetic":
+        from ulscal.sim.scene import scene_from_spec
+
+        scene_from_spec(spec)
 
 
 def _bauds():

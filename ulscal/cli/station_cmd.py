@@ -28,22 +28,30 @@ Exit code: 0 pass, 1 fail (a check out of its limit), 2 bad input."""
 def add_station_parser(stages) -> None:
     import argparse
 
+    from ulscal.cli.validate import SEED, Number, PathArg, Text
+
     s = stages.add_parser("station", help="the whole factory station: intrinsics, T_head_cam, laser plane, head axis",
                           description=STATION_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    s.add_argument("--images", metavar="DIR", help="station folder (with --sim: where to render it; default OUT's folder/station_images)")
-    s.add_argument("--rig", metavar="NAME|PATH", help="calibration rig model (default: the station.json's, or calibration_rig_DEVICE)")
-    s.add_argument("--device", default="uls100", metavar="NAME|PATH",
+    s.add_argument("--images", metavar="DIR", type=PathArg("dir", "station folder"),
+                   help="station folder (with --sim: where to render it; default OUT's folder/station_images)")
+    s.add_argument("--rig", metavar="NAME|PATH", type=PathArg("name-or-file", "rig model"),
+                   help="calibration rig model (default: the station.json's, or calibration_rig_DEVICE)")
+    s.add_argument("--device", default="uls100", metavar="NAME|PATH", type=PathArg("name-or-file", "device profile"),
                    help="device profile: serial number, port/window geometry and stepper constants (default: %(default)s)")
-    s.add_argument("--serial", metavar="SN", help="serial number (default: the station's or the device profile's)")
-    s.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (JSON)")
-    s.add_argument("--report", metavar="DIR", help="write report.html / report.json with plots into DIR")
+    s.add_argument("--serial", metavar="SN", type=Text("a serial number"),
+                   help="serial number (default: the station's or the device profile's)")
+    s.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
+                   help="calibration file to write (JSON)")
+    s.add_argument("--report", metavar="DIR", type=PathArg("out-dir"),
+                   help="write report.html / report.json with plots into DIR")
     s.add_argument("--sim", action="store_true", help="render the station images on the virtual scanner first "
                    "(on every core; ULSCAL_WORKERS=N sets the number of processes, 1 none)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the simulated station (default: %(default)s)")
-    s.add_argument("--rig-stops", type=int, default=None, metavar="N",
-                   help="with --sim: rig stops for the laser plane, home + N-1 slide positions over ±25 mm "
-                        "(default: 21; the plane's σ falls as 1/√N)")
-    s.add_argument("--thresholds", metavar="JSON", help="file of pass/fail limits overriding the defaults "
+    s.add_argument("--seed", type=SEED, default=0, help="seed of the simulated station (default: %(default)s)")
+    s.add_argument("--rig-stops", type=Number(int, 1, 1000), default=None, metavar="N",
+                   help="with --sim: rig stops for the laser plane, home + N-1 slide positions over ±25 mm, "
+                        "1..1000 (default: 21; the plane's σ falls as 1/√N)")
+    s.add_argument("--thresholds", metavar="JSON", type=PathArg("in-file", "thresholds file", json=True),
+                   help="file of pass/fail limits overriding the defaults "
                    "(keys: rms_px_max, holdout_rms_px_max, coverage_min, focal_sigma_rel_max, rig_pose_rms_px_max, "
                    "plane_rms_m_max, plane_normal_sigma_deg_max, plane_offset_sigma_m_max, head_rms_m_max, backlash_arcmin_max)")
     s.add_argument("--json", action="store_true", help="print the verdict and figures as JSON on stdout")
@@ -54,8 +62,11 @@ def add_station_parser(stages) -> None:
 def run_station_cmd(args) -> int:
     from pathlib import Path
 
-    from ulscal.calib.station import Thresholds, rig_slides_m, run_station
+    from ulscal.calib.station import rig_slides_m, run_station
+    from ulscal.cli.validate import BadArgumentError, read_json_object, removing_new_folder_on_failure
     from ulscal.errors import UlscalError
+    from ulscal.jigs.models import load_jig
+    from ulscal.scanner.device import load_device
     from ulscal.sim.station import simulate_station
 
     t0 = time.perf_counter()
@@ -63,17 +74,27 @@ def run_station_cmd(args) -> int:
     images = Path(args.images) if args.images else out.parent / "station_images"
     try:
         _refuse_overwriting_inputs(args, out, images)
-        thresholds = Thresholds()
-        if args.thresholds:
-            thresholds = Thresholds.from_dict(json.loads(Path(args.thresholds).read_text()))
+        thresholds = _thresholds(args.thresholds)
+        if args.rig_stops is not None and not args.sim:
+            raise BadArgumentError("--rig-stops sets the stops of the simulated station: give it with --sim")
+        if not args.sim:
+            if not images.is_dir():
+                raise BadArgumentError(f"--images {images}: no such station folder (or give --sim to render one)")
+            if (images / "station.json").is_file():
+                read_json_object(images / "station.json", "--images", "station file")
+        dev = load_device(args.device)                   # bad models refused before anything is rendered
+        if args.rig or args.sim:
+            load_jig(args.rig or f"calibration_rig_{dev.name}")
         if args.sim:
             print(f"rendering the station on the virtual scanner ({args.device}) into {images}", file=sys.stderr)
-            simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress,
-                             workers=None, **({} if args.rig_stops is None else {"rig_slides": rig_slides_m(args.rig_stops)}))
+            with removing_new_folder_on_failure(images):
+                simulate_station(args.device, images, rig_name=args.rig, seed=args.seed, progress=not args.no_progress,
+                                 workers=None, **({} if args.rig_stops is None else
+                                                  {"rig_slides": rig_slides_m(args.rig_stops)}))
         res = run_station(images, out, device=args.device, rig=args.rig, report_dir=args.report,
                           thresholds=thresholds, serial=args.serial, progress=not args.no_progress,
                           command_line=["ulscal", *sys.argv[1:]])
-    except (UlscalError, OSError, json.JSONDecodeError) as e:
+    except (UlscalError, OSError) as e:
         print(f"ulscal calibrate station: error: {e}", file=sys.stderr)
         return 2
     elapsed = time.perf_counter() - t0
@@ -91,6 +112,23 @@ def run_station_cmd(args) -> int:
         print(f"verdict: {verdict} — calibration {out}" + (f", report {res.report_dir}/report.html" if res.report_dir else "")
               + f" ({elapsed:.0f} s)")
     return 0 if res.passed else 1
+
+
+def _thresholds(path):
+    """The pass/fail limits: the defaults, or those of the --thresholds file (a JSON object of
+    finite numbers; anything else is refused naming the file and the key)."""
+    import math
+
+    from ulscal.calib.station import Thresholds
+    from ulscal.cli.validate import BadArgumentError, read_json_object
+
+    if not path:
+        return Thresholds()
+    doc = read_json_object(path, "--thresholds", "thresholds file")
+    for key, value in doc.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise BadArgumentError(f"--thresholds {path}: {key} must be a finite number; got {value!r}")
+    return Thresholds.from_dict(doc)
 
 
 def _refuse_overwriting_inputs(args, out, images) -> None:
