@@ -420,7 +420,7 @@ def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: st
     n_side = int(math.ceil(r_img / res))
     if (2 * n_side + 1) ** 2 > max_pixels:
         raise ImageError(f"an image of {2 * n_side + 1}² pixels at {res} m is too large: choose a coarser "
-                         "--resolution-m or a smaller --max-range-m")
+                         "--resolution-m (resolution_m), or in Python a smaller max_range_m")
     order = np.argsort(phi, kind="stable")
     phs = phi[order]
     full, step, w, max_off = _angular_reach(beams, phs, fill, window_rad)
