@@ -5,6 +5,8 @@ Every error names the offending value or shape and, where it can, says what to d
 
 from __future__ import annotations
 
+import contextlib
+
 __all__ = [
     "UlscalError",
     "ShapeError",
@@ -12,6 +14,7 @@ __all__ = [
     "DegenerateGeometryError",
     "TotalInternalReflectionError",
     "NotConvergedError",
+    "document_errors",
 ]
 
 
@@ -37,3 +40,21 @@ class TotalInternalReflectionError(UlscalError, ValueError):
 
 class NotConvergedError(UlscalError, RuntimeError):
     """An iterative solver stopped before reaching its tolerance."""
+
+
+@contextlib.contextmanager
+def document_errors(source, error: type[Exception]):
+    """Turn what reading a JSON document ``source`` raises into ``error`` with ``source`` in its message.
+
+    A `KeyError` becomes ``error("<source>: missing field '<key>'")``; a `TypeError` or
+    `ValueError` (a lower layer's typed error among them) ``error("<source>: <message>")``; an
+    ``error`` raised inside passes unchanged.
+    """
+    try:
+        yield
+    except KeyError as e:
+        raise error(f"{source}: missing field {e.args[0]!r}") from None
+    except (TypeError, ValueError) as e:
+        if isinstance(e, error):
+            raise
+        raise error(f"{source}: {e}") from None

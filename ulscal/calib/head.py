@@ -90,10 +90,10 @@ from scipy.optimize import least_squares
 from ulscal.calib.errors import CalibrationError
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
-from ulscal.errors import ShapeError
+from ulscal.errors import ShapeError, document_errors
 from ulscal.geometry.transforms import R_from_rotvec, _skew, invert, make_transform, rotvec_from_R
 from ulscal.jigs.targets import ChessboardTarget, target_from_dict
-from ulscal.scanner.device import DeviceProfileError, pose_from_dict
+from ulscal.scanner.device import pose_from_dict
 from ulscal.scanner.kinematics import HeadKinematics
 
 __all__ = [
@@ -178,7 +178,7 @@ def head_fixture_from_dict(doc: dict, source: str = "<dict>") -> HeadFixture:
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
         raise HeadFixtureError(f"{source}: schema is {got!r}, expected {SCHEMA!r}")
-    try:
+    with document_errors(source, HeadFixtureError):  # pose_from_dict's DeviceProfileError is a ValueError
         target = target_from_dict(doc["target"])
         if not isinstance(target, ChessboardTarget):
             raise HeadFixtureError(f"{source}: the head fixture target must be a chessboard; got {target.kind!r}")
@@ -188,14 +188,6 @@ def head_fixture_from_dict(doc: dict, source: str = "<dict>") -> HeadFixture:
                          float(scan.get("half_range_deg", 25.0)), int(scan.get("positions_per_direction", 7)),
                          float(scan.get("margin_px", 10.0)), doc.get("device"), str(doc.get("description", "")),
                          source)
-    except KeyError as e:
-        raise HeadFixtureError(f"{source}: missing field {e.args[0]!r}") from None
-    except DeviceProfileError as e:
-        raise HeadFixtureError(f"{source}: {e}") from None
-    except (TypeError, ValueError) as e:
-        if isinstance(e, HeadFixtureError):
-            raise
-        raise HeadFixtureError(f"{source}: {e}") from None
     if not 0.0 < fx.half_range_deg < 85.0:
         raise HeadFixtureError(f"{source}: scan.half_range_deg must be in (0, 85); got {fx.half_range_deg}")
     if fx.positions_per_direction < 2:

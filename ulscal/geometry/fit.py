@@ -51,7 +51,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, fields, is_dataclass, replace
-from typing import Callable
+from typing import Callable, ClassVar
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -250,7 +250,23 @@ class LineFit(_FitResult):
 
 
 @dataclass(frozen=True, eq=False, kw_only=True, repr=False)
-class CircleFit(_FitResult):
+class _RoundFit(_FitResult):
+    """Fields and residuals common to `CircleFit` (``_dim`` 2) and `SphereFit` (``_dim`` 3)."""
+
+    _dim: ClassVar[int]
+
+    center: np.ndarray
+    radius_m: float
+
+    def residuals(self, points) -> np.ndarray:
+        """Signed radial distances ``|x - center| - radius_m`` (m) of ``points`` (..., D), with
+        D = 2 for a circle and 3 for a sphere."""
+        p = as_vectors(points, self._dim, "points")
+        return np.linalg.norm(p - self.center, axis=-1) - self.radius_m
+
+
+@dataclass(frozen=True, eq=False, kw_only=True, repr=False)
+class CircleFit(_RoundFit):
     """A circle in the plane.
 
     Attributes
@@ -263,17 +279,11 @@ class CircleFit(_FitResult):
         As for `PlaneFit`.
     """
 
-    center: np.ndarray
-    radius_m: float
-
-    def residuals(self, points) -> np.ndarray:
-        """Signed radial distances ``|x - center| - radius_m`` (m) of ``points`` (..., 2)."""
-        p = as_vectors(points, 2, "points")
-        return np.linalg.norm(p - self.center, axis=-1) - self.radius_m
+    _dim = 2
 
 
 @dataclass(frozen=True, eq=False, kw_only=True, repr=False)
-class SphereFit(_FitResult):
+class SphereFit(_RoundFit):
     """A sphere.
 
     Attributes
@@ -286,13 +296,7 @@ class SphereFit(_FitResult):
         As for `PlaneFit`.
     """
 
-    center: np.ndarray
-    radius_m: float
-
-    def residuals(self, points) -> np.ndarray:
-        """Signed radial distances ``|x - center| - radius_m`` (m) of ``points`` (..., 3)."""
-        p = as_vectors(points, 3, "points")
-        return np.linalg.norm(p - self.center, axis=-1) - self.radius_m
+    _dim = 3
 
 
 @dataclass(frozen=True, eq=False, kw_only=True, repr=False)
@@ -524,8 +528,9 @@ def _radial_refine(q: np.ndarray, c0: np.ndarray, r0: float):
     return least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
 
 
-def _fit_round(points, dim: int, what: str):
-    """Shared circle (dim 2) / sphere (dim 3) fit → (center, radius, rms, n) or FitFailure."""
+def _fit_round(points, cls: type[_RoundFit], what: str) -> _RoundFit | FitFailure:
+    """Shared circle (`CircleFit`, dim 2) / sphere (`SphereFit`, dim 3) fit → ``cls`` or FitFailure."""
+    dim = cls._dim
     min_points = dim + 1
     prep = _prepare(points, dim, min_points, what)
     if not prep:
@@ -560,7 +565,7 @@ def _fit_round(points, dim: int, what: str):
     center = prep.centroid + prep.spread * c
     radius = prep.spread * r
     rms = _rms(np.linalg.norm(prep.p - center, axis=1) - radius)
-    return center, radius, rms, n_pts
+    return cls(center=center, radius_m=radius, rms_m=rms, n_inliers=n_pts)
 
 
 def fit_circle(points_2d) -> CircleFit | FitFailure:
@@ -583,11 +588,7 @@ def fit_circle(points_2d) -> CircleFit | FitFailure:
     ShapeError
         If ``points_2d`` is not of shape (N, 2).
     """
-    out = _fit_round(points_2d, 2, "circle")
-    if not out:
-        return out
-    center, radius, rms, n = out
-    return CircleFit(center=center, radius_m=radius, rms_m=rms, n_inliers=n)
+    return _fit_round(points_2d, CircleFit, "circle")
 
 
 def fit_sphere(points) -> SphereFit | FitFailure:
@@ -610,11 +611,7 @@ def fit_sphere(points) -> SphereFit | FitFailure:
     ShapeError
         If ``points`` is not of shape (N, 3).
     """
-    out = _fit_round(points, 3, "sphere")
-    if not out:
-        return out
-    center, radius, rms, n = out
-    return SphereFit(center=center, radius_m=radius, rms_m=rms, n_inliers=n)
+    return _fit_round(points, SphereFit, "sphere")
 
 
 # --------------------------------------------------------------------------------------------

@@ -62,11 +62,14 @@ def robust_sigma(x) -> float:
     return 1.4826 * float(np.median(np.abs(x - np.median(x))))
 
 
-def _k_sigma_rejection(p, fit, k_sigma: float, max_iter: int, min_points: int, *, centred: bool):
+def _k_sigma_rejection(p, fit, what: str, k_sigma: float, max_iter: int, min_points: int, *, centred: bool):
     """Fit, drop the points beyond ``k_sigma`` robust σ of the residuals (measured from their
     median if ``centred``, else from 0), refit; until nothing changes, too few points would be
-    left, or ``max_iter`` rounds. Returns ``(failure or None, kept mask, last robust σ)``."""
+    left, or ``max_iter`` rounds. Returns ``(failure or None, kept mask, last robust σ)``; the
+    failure when ``p`` has fewer than ``min_points`` points (the ``what`` fit) or a fit fails."""
     n = p.shape[0]
+    if n < min_points:
+        return FitFailure(f"{what} fit needs at least {min_points} points; got {n}", n_points=n), None, 0.0
     mask = np.ones(n, dtype=bool)
     sig = 0.0
     for _ in range(max_iter):
@@ -106,9 +109,7 @@ def robust_plane(p, *, k_sigma: float = 3.0, max_iter: int = 8, min_points: int 
     """
     p = np.asarray(p, dtype=float).reshape(-1, 3)
     n = p.shape[0]
-    if n < min_points:
-        return FitFailure(f"plane fit needs at least {min_points} points; got {n}", n_points=n)
-    failed, mask, sig = _k_sigma_rejection(p, fit_plane, k_sigma, max_iter, min_points, centred=True)
+    failed, mask, sig = _k_sigma_rejection(p, fit_plane, "plane", k_sigma, max_iter, min_points, centred=True)
     if failed is not None:
         return failed
     if mask.sum() < min_points:
@@ -193,10 +194,7 @@ def sphere_with_covariance(p, *, k_sigma: float = 3.0, max_iter: int = 6,
     SphereMeasurement or FitFailure
     """
     p = np.asarray(p, dtype=float).reshape(-1, 3)
-    n = p.shape[0]
-    if n < min_points:
-        return FitFailure(f"sphere fit needs at least {min_points} points; got {n}", n_points=n)
-    failed, mask, _ = _k_sigma_rejection(p, fit_sphere, k_sigma, max_iter, min_points, centred=False)
+    failed, mask, _ = _k_sigma_rejection(p, fit_sphere, "sphere", k_sigma, max_iter, min_points, centred=False)
     if failed is not None:
         return failed
     f = fit_sphere(p[mask])

@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from ulscal import __version__
-from ulscal.capture.rawfile import (_PREAMBLE, MAGIC, REC_END, REC_EVENT, REC_HEADER, _frame, _fsync_dir, _json_bytes,
-                                    _lock, _move_tail, _preamble, _records, _Source, _utc_now, _write_all)
+from ulscal.capture.rawfile import (_PREAMBLE, MAGIC, REC_END, REC_EVENT, REC_HEADER, _AppendOnlyFile, _frame,
+                                    _fsync_dir, _json_bytes, _lock, _move_tail, _preamble, _records, _Source, _utc_now,
+                                    _write_all)
 from ulscal.msis.beams import NOMINAL_SOUND_SPEED_M_S, Beams, MsisError
 from ulscal.msis.seanet import MT, HeadData, StreamParser
 
@@ -185,7 +186,7 @@ def _collect(packets, time_us, msgs, times) -> None:
             times.append(time_us * 1e-6)
 
 
-class MsisRawWriter:
+class MsisRawWriter(_AppendOnlyFile):
     """Append-only writer of an ``.msisraw`` capture (`create`, `resume`, `open`)."""
 
     def __init__(self, path: Path, fd: int, header: MsisCaptureHeader):
@@ -269,19 +270,3 @@ class MsisRawWriter:
         self._write(_frame(REC_END, _json_bytes({"complete": True, "chunks": self.chunks, "utc": _utc_now("milliseconds"),
                                                  **data})))
         self.close()
-
-    def close(self) -> None:
-        if self._fd is None:
-            return
-        fd, self._fd = self._fd, None
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False

@@ -23,7 +23,7 @@ import numpy as np
 
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
-from ulscal.errors import UlscalError
+from ulscal.errors import UlscalError, document_errors
 from ulscal.geometry.transforms import R_from_rotvec, invert, make_transform
 from ulscal.optics.flatport import FlatPort, PortLayer
 from ulscal.optics.glass import get_material
@@ -223,7 +223,7 @@ def _port(d: dict, what: str) -> PortSpec:
 def _build(doc: dict, source: str) -> DeviceProfile:
     if doc.get("schema") != SCHEMA:
         raise DeviceProfileError(f"{source}: schema is {doc.get('schema')!r}, expected {SCHEMA!r}")
-    try:
+    with document_errors(source, DeviceProfileError):
         c = doc["camera"]
         camera = CameraModel(c["width_px"], c["height_px"], c["fx_px"], c["fy_px"], c["cx_px"], c["cy_px"],
                              tuple(c["dist"]))
@@ -247,12 +247,6 @@ def _build(doc: dict, source: str) -> DeviceProfile:
         prof = DeviceProfile(str(doc["name"]), str(doc["serial_number"]), str(doc.get("description", "")),
                              camera, optics, sensor, pose_from_dict(doc["T_head_cam"], "T_head_cam"),
                              _port(doc["camera_port"], "camera_port"), laser, head, doc)
-    except KeyError as e:
-        raise DeviceProfileError(f"{source}: missing field {e.args[0]!r}") from None
-    except (TypeError, ValueError) as e:
-        if isinstance(e, DeviceProfileError):
-            raise
-        raise DeviceProfileError(f"{source}: {e}") from None
     lo, hi = head.sector_deg
     if not lo < hi:
         raise DeviceProfileError(f"{source}: sector_deg must be (min, max) with min < max; got {head.sector_deg}")

@@ -136,7 +136,7 @@ from ulscal.capture.rawfile.writer import FSYNC_MODES, RawCaptureWriter
 from ulscal.capture.rawfile.codec import _frame, _json_bytes  # noqa: F401
 from ulscal.capture.rawfile.header import _PREAMBLE, _preamble, _utc_now  # noqa: F401
 from ulscal.capture.rawfile.reader import _records, _Source  # noqa: F401
-from ulscal.capture.rawfile.writer import _fsync_dir, _lock, _move_tail, _write_all  # noqa: F401
+from ulscal.capture.rawfile.writer import _AppendOnlyFile, _fsync_dir, _lock, _move_tail, _write_all  # noqa: F401
 
 __all__ = [
     "MAGIC", "SYNC", "FORMAT_VERSION", "SCHEMA", "SUFFIX",

@@ -91,7 +91,34 @@ def _check_policy(fsync, every, interval) -> None:
             raise ValueError(f"{name} must be a number > 0 or None; got {v!r}")
 
 
-class RawCaptureWriter:
+class _AppendOnlyFile:
+    """`close` and the context manager of an append-only writer on the file descriptor ``_fd``
+    (`RawCaptureWriter`, `ulscal.msis.capture_file.MsisRawWriter`)."""
+
+    _fd: int | None
+
+    def _fsync_at_close(self, fd: int) -> None:
+        os.fsync(fd)
+
+    def close(self) -> None:
+        """fsync and close (idempotent). Does not write an end record (see `finish`)."""
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            self._fsync_at_close(fd)
+        finally:
+            os.close(fd)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class RawCaptureWriter(_AppendOnlyFile):
     """Append-only writer of a ``.ulsraw`` capture; create one with `create`, `resume` or
     `open` (see the `ulscal.capture.rawfile` docstring for the layout, the durability and the
     resume rules).
@@ -424,24 +451,10 @@ class RawCaptureWriter:
         self.close()
         return doc
 
-    def close(self) -> None:
-        """fsync and close (idempotent). Does not write an end record (see `finish`)."""
-        if self._fd is None:
-            return
-        fd, self._fd = self._fd, None
-        try:
-            if not self._broken:
-                os.fsync(fd)
-                self.fsync_count += 1
-        finally:
-            os.close(fd)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
+    def _fsync_at_close(self, fd: int) -> None:
+        if not self._broken:
+            os.fsync(fd)
+            self.fsync_count += 1
 
     def __repr__(self) -> str:
         state = "closed" if self._fd is None else "open"
