@@ -29,8 +29,8 @@ PKG = ROOT / "ulscal"
 
 #: Bottom to top; a package imports only packages on lower levels (docs/architecture.md).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("ulscal", "ulscal.errors", "ulscal.cores"),                   # the version, the typed-error base, core count
-    ("ulscal.geometry",),                                          # transforms, rays, fits, ray caster
+    ("ulscal", "ulscal.errors"),                                   # the version, the typed-error base
+    ("ulscal.geometry", "ulscal.cores"),                           # transforms, rays, fits, ray caster; core count
     ("ulscal.optics", "ulscal.io", "ulscal.jigs", "ulscal.protocol"),
     ("ulscal.camera", "ulscal.laser"),
     ("ulscal.scanner",),

@@ -1,4 +1,4 @@
-"""How many cores a computation may use: one rule for every package (level 0, beside the errors).
+"""How many cores a computation may use: one rule for every package (level 1, on the errors).
 
 ``ULSCAL_WORKERS`` (an integer ≥ 1) overrides the default, the cores this process may run on.
 The simulator's process pools (`ulscal.sim.parallel`) and the jig report's boss threads
@@ -9,9 +9,15 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["WORKERS_ENV", "worker_count"]
+from ulscal.errors import UlscalError
+
+__all__ = ["WORKERS_ENV", "WorkersSettingError", "worker_count"]
 
 WORKERS_ENV = "ULSCAL_WORKERS"
+
+
+class WorkersSettingError(UlscalError, ValueError):
+    """``ULSCAL_WORKERS`` is set to something other than a positive integer."""
 
 
 def worker_count(n_jobs: int | None = None) -> int:
@@ -22,7 +28,7 @@ def worker_count(n_jobs: int | None = None) -> int:
 
     Raises
     ------
-    ValueError
+    WorkersSettingError
         ``ULSCAL_WORKERS`` is set to something other than a positive integer.
     """
     env = os.environ.get(WORKERS_ENV, "").strip()
@@ -32,7 +38,7 @@ def worker_count(n_jobs: int | None = None) -> int:
         except ValueError:
             n = 0
         if n < 1:
-            raise ValueError(f"{WORKERS_ENV}={env!r}: give a positive integer (1: no worker processes)")
+            raise WorkersSettingError(f"{WORKERS_ENV}={env!r}: give a positive integer (1: no worker processes)")
     else:
         try:
             n = len(os.sched_getaffinity(0))

@@ -468,8 +468,11 @@ class ScanSession:
         try:
             have = writer.header.notes.get("scan_steps")
             if have is not None and have != steps.to_dict():
+                fitted = (f" after fitting it to the device's mechanical sector {info.sector_steps[0]}.."
+                          f"{info.sector_steps[1]} ({self._trimmed} steps trimmed)" if self._trimmed else "")
                 raise CaptureSetupError(f"{cfg.out} was captured with the motor steps {have}, this plan gives "
-                                        f"{steps.to_dict()}: resume with the same calibration and sector")
+                                        f"{steps.to_dict()}{fitted}: resume with the same calibration and sector "
+                                        "(and device firmware), or capture into a new file")
             writer.add_event("session_start", "scan session started" + (" (resume)" if resumed else ""),
                              port=cfg.port, baud=cfg.baud, device=info.__dict__, n_present=writer.n_profiles,
                              n_planned=steps.n_profiles)

@@ -7,7 +7,6 @@ imports what it needs when it runs.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 
 from ulscal import __version__
@@ -173,67 +172,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt so that the same cleanup runs (temp files
-    removed, captures closed, the emulator stopped)."""
-
-
-#: The signal (SIGINT, SIGTERM) received while a command runs, if any.
-_received: list = []
-
-
-def _importing(frame) -> bool:
-    """The main thread is inside an import (its stack holds importlib's frames)."""
-    while frame is not None:
-        if frame.f_code.co_filename.startswith("<frozen importlib"):
-            return True
-        frame = frame.f_back
-    return False
-
-
-def _on_signal(signum, frame):
-    """SIGINT → KeyboardInterrupt, SIGTERM → `Terminated`, raised where the main thread is — but
-    not inside an import: an exception raised there can be swallowed or turned into an
-    ImportError by the module being imported (numpy's C extension does), and a half-imported
-    extension can fail the exit. There the signal is sent again 20 ms later, until the import
-    is over."""
-    import os
-    import signal
-    import threading
-
-    if not _received:
-        _received.append(signum)
-    if _importing(frame):
-        t = threading.Timer(0.02, os.kill, (os.getpid(), signum))
-        t.daemon = True
-        t.start()
-        return
-    if signum == signal.SIGTERM:
-        raise Terminated(f"terminated by signal {signum}")
-    raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def _signals_as_interrupts():
-    """While ``ulscal`` runs (from before its imports), SIGINT and SIGTERM raise KeyboardInterrupt /
-    `Terminated` (`_on_signal`) instead of ending the process on the spot with no cleanup; the
-    previous handlers are restored after. Only the main thread can set handlers: elsewhere the
-    signals keep theirs."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    _received.clear()
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
 def command_parser(parser, args):
     """The parser of the command that ``args`` runs (the one whose ``func`` default it holds)."""
     for action in parser._actions:
@@ -249,11 +187,12 @@ def main(argv=None) -> int:
     """Parse, check the paths (`ulscal.cli.validate.check_paths`), run the command. Bad input is
     exit 2 with one line on stderr (usage errors: argparse's SystemExit(2); an OSError that escapes
     a command: "cannot read or write a file"); SIGINT and SIGTERM, from before the first import
-    on, end with exit 130 / 143 and one line (`_on_signal`)."""
+    on, end with exit 130 / 143 and one line (`ulscal.cli.signals`)."""
+    from ulscal.cli import signals
     from ulscal.errors import UlscalError
 
     try:
-        with _signals_as_interrupts():
+        with signals.signals_as_interrupts(sys._getframe()):
             parser = build_parser()
             args = parser.parse_args(argv)
             if not hasattr(args, "func"):
@@ -262,26 +201,31 @@ def main(argv=None) -> int:
             from ulscal.cli.validate import check_paths
 
             check_paths(command_parser(parser, args), args)
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+        if signals.undelivered():                    # it came in the command's last import: honour it
+            return _interrupted(None)
+        return code
     except UlscalError as e:
         print(f"ulscal: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     except OSError as e:                             # the file system refused (disk full, permissions …)
-        if _received:                                # — unless a signal is what really happened
+        if signals.received() is not None:           # — unless a signal is what really happened
             return _interrupted(e)
         print(f"ulscal: error: cannot read or write a file: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     except BaseException as e:                       # noqa: BLE001 — re-raised unless it is an interrupt
-        if not isinstance(e, KeyboardInterrupt) and not _received:
+        if not isinstance(e, KeyboardInterrupt) and signals.received() is None:
             raise
         return _interrupted(e)
 
 
-def _interrupted(e: BaseException) -> int:
+def _interrupted(e: BaseException | None) -> int:
     """One line and 130 (SIGINT) or 143 (SIGTERM), for an interrupt or what a signal turned into."""
     import signal
 
-    terminated = isinstance(e, Terminated) or _received[:1] == [signal.SIGTERM]
+    from ulscal.cli.signals import Terminated, received
+
+    terminated = isinstance(e, Terminated) or received() == signal.SIGTERM
     print(f"ulscal: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
     return 128 + (15 if terminated else 2)
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from ulscal.cli.validate import (COUNT, FINITE, NONNEG, POSITIVE, SEED, TCP_PORT, Number, PathArg, Text,
+from ulscal.cli.validate import (COUNT, FINITE, NONNEG, POSITIVE, SEED, Number, PathArg, add_serve_options,
                                  angle_pair, check_port)
 
 CAPTURE_HELP = """\
@@ -153,12 +153,7 @@ def _beam_source(recording, scene, preset, seed):
 def add_sim_msis_device_parser(sub) -> None:
     p = sub.add_parser("sim-msis", help="serve an emulated SeaNet imaging head (pty or TCP)", description=SIM_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
-    where.add_argument("--tcp", type=TCP_PORT, metavar="PORT", default=None,
-                       help="serve on this TCP port (0: any free)")
-    p.add_argument("--host", default="127.0.0.1", type=Text("a host name or address"),
-                   help="TCP address (default: %(default)s)")
+    add_serve_options(p, "TCP address (default: %(default)s)")
     p.add_argument("--recording", default=None, metavar="REC", type=PathArg("in-any", "recording"),
                    help="play this recording back")
     p.add_argument("--scene", default="basin", type=PathArg("name-or-file", "scene file"),

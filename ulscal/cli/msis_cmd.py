@@ -41,6 +41,14 @@ def _recording_args(p) -> None:
                    help="sonar depth, 0..11000 m (default: %(default)s)")
 
 
+def _output_folder_args(p, out_help: str = "output folder (created if missing)",
+                        force_help: str = "replace the files of an earlier run in --out") -> None:
+    """``--out DIR``, ``--force`` and ``--json`` of a command that writes its results into a folder."""
+    p.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"), help=out_help)
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+
+
 def add_msis_parser(sub) -> None:
     p = sub.add_parser(
         "msis",

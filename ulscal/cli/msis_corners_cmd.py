@@ -18,7 +18,7 @@ OUTPUTS = ("corners.json", "corners.png", "corners.html")
 
 def add_msis_corners_parser(ss) -> None:
     """Register ``corners`` under ``ulscal msis``."""
-    from ulscal.cli.msis_cmd import SONAR_POSE, _recording_args
+    from ulscal.cli.msis_cmd import SONAR_POSE, _output_folder_args, _recording_args
     from ulscal.cli.validate import NONNEG_INT, PathArg
 
     c = ss.add_parser(
@@ -38,10 +38,8 @@ def add_msis_corners_parser(ss) -> None:
     which.add_argument("--revolution", type=NONNEG_INT, default=None, metavar="K",
                        help="only the K-th full turn (sector scans: sweep), from 0 (default: every full turn)")
     which.add_argument("--all", action="store_true", help="every scan, the partial first/last ones included")
-    c.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
-                   help="output folder for corners.json, corners.png, corners.html (created if missing)")
-    c.add_argument("--force", action="store_true", help="replace the corner files of an earlier run in --out")
-    c.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+    _output_folder_args(c, "output folder for corners.json, corners.png, corners.html (created if missing)",
+                        "replace the corner files of an earlier run in --out")
     c.set_defaults(func=run_corners_cmd)
 
 

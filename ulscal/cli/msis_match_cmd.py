@@ -29,7 +29,7 @@ LOCALIZE_FILES = ("localization.json", "localization.csv", "localization.png")
 
 def add_msis_match_parsers(ss) -> None:
     """Register ``match`` and ``localize`` under ``ulscal msis``."""
-    from ulscal.cli.msis_cmd import _recording_args
+    from ulscal.cli.msis_cmd import _output_folder_args, _recording_args
     from ulscal.cli.validate import SEED, Number, PathArg, Spec
 
     doc = (__doc__ or "").split("\n\n", 1)[1]
@@ -44,10 +44,7 @@ def add_msis_match_parsers(ss) -> None:
     m.add_argument("--method", default="acoustic", choices=["acoustic", "sog", "ndt", "icp_point", "icp_line"],
                    help="acoustic likelihood field (seed 001), or a baseline on the range scans (default: %(default)s)")
     m.add_argument("--no-png", action="store_true", help="do not draw the score surfaces")
-    m.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
-                   help="output folder (created if missing)")
-    m.add_argument("--force", action="store_true", help="replace the files of an earlier run in --out")
-    m.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+    _output_folder_args(m)
     m.set_defaults(func=run_match)
 
     lo = ss.add_parser("localize", help="Monte Carlo localisation of a recording in an acoustic map (map.npz)",
@@ -59,10 +56,7 @@ def add_msis_match_parsers(ss) -> None:
     lo.add_argument("--particles", type=Number(int, 100, 10**6), default=40000,
                     help="particles of the uniform start, 100..10⁶ (default: %(default)s)")
     lo.add_argument("--seed", type=SEED, default=0, help="random seed (default: %(default)s)")
-    lo.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"),
-                    help="output folder (created if missing)")
-    lo.add_argument("--force", action="store_true", help="replace the files of an earlier run in --out")
-    lo.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+    _output_folder_args(lo)
     lo.set_defaults(func=run_localize)
 
 

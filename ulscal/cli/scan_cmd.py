@@ -7,8 +7,8 @@ import json
 import re
 import sys
 
-from ulscal.cli.validate import (FINITE, NONNEG, POSITIVE, SEED, TCP_PORT, ANGLE_STEP, Number, PathArg, Spec,
-                                 Text, angle_pair, check_port)
+from ulscal.cli.validate import (FINITE, NONNEG, POSITIVE, SEED, ANGLE_STEP, Number, PathArg, Spec, Text,
+                                 add_serve_options, angle_pair, check_port)
 
 SCAN_HELP = """\
 Capture a scan: connect to the scanner (identify, protocol version, the calibration's serial
@@ -129,12 +129,7 @@ def add_sim_device_parser(sub) -> None:
     p = sub.add_parser("sim-device", help="serve the virtual scanner over the wire protocol (pty or TCP)",
                        description=SIM_DEVICE_HELP.format(faults=FAULT_GRAMMAR),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
-    where.add_argument("--tcp", type=TCP_PORT, metavar="PORT", default=None,
-                       help="serve on this TCP port (0: any free)")
-    p.add_argument("--host", default="127.0.0.1", type=Text("a host name or address"),
-                   help="TCP address to listen on (default: %(default)s)")
+    add_serve_options(p, "TCP address to listen on (default: %(default)s)")
     p.add_argument("--device", default="uls100", type=PathArg("name-or-file", "device profile"),
                    help="device profile (default: %(default)s)")
     p.add_argument("--scene", default="test_jig", type=PathArg("name-or-file", "scene"),
@@ -253,7 +248,7 @@ def run_scan_cmd(args) -> int:
         try:
             res = ScanSession(cfg, progress=not args.no_progress).run()
         except KeyboardInterrupt as e:
-            from ulscal.cli.main import Terminated
+            from ulscal.cli.signals import Terminated
 
             term = isinstance(e, Terminated)
             print(f"ulscal scan: {'terminated (SIGTERM)' if term else 'interrupted'}; the capture {args.out} is kept: "

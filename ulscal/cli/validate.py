@@ -38,8 +38,8 @@ from pathlib import Path
 from ulscal.errors import UlscalError
 
 __all__ = ["BadArgumentError", "Number", "PathArg", "Spec", "Text", "FINITE", "POSITIVE", "NONNEG", "COUNT",
-           "NONNEG_INT", "SEED", "TCP_PORT", "ANGLE_STEP", "angle_pair", "number_tuple", "check_paths",
-           "check_port", "read_json_object", "reading", "naming", "check_motor_step",
+           "NONNEG_INT", "SEED", "TCP_PORT", "ANGLE_STEP", "angle_pair", "number_tuple", "add_serve_options",
+           "check_paths", "check_port", "read_json_object", "reading", "naming", "check_motor_step",
            "removing_new_folder_on_failure"]
 
 
@@ -173,6 +173,16 @@ def angle_pair(what: str = "A:B in degrees, e.g. -85:85"):
     return number_tuple(2, ":", what)
 
 
+def add_serve_options(p, host_help: str) -> None:
+    """``--pty`` or ``--tcp PORT``, and ``--host`` (help ``host_help``), of a command that serves an
+    emulated device (``sim-device``, ``sim-msis``)."""
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (default)")
+    where.add_argument("--tcp", type=TCP_PORT, metavar="PORT", default=None,
+                       help="serve on this TCP port (0: any free)")
+    p.add_argument("--host", default="127.0.0.1", type=Text("a host name or address"), help=host_help)
+
+
 # ----------------------------------------------------------------------------- paths
 ROLES = {
     "in-file": "an input file",
@@ -222,6 +232,13 @@ def _looks_like_a_path(text: str) -> bool:
     return os.sep in text or "/" in text or Path(text).suffix.lower() == ".json"
 
 
+def _is_a_file(value, role: str) -> bool:
+    """``value`` names a file to read (a name-or-file option's built-in name does not)."""
+    if role == "name-or-file" and not _looks_like_a_path(str(value)):
+        return False
+    return Path(value).is_file()
+
+
 def check_path(label: str, value, role: str, what: str) -> None:
     """Raise `BadArgumentError` if ``value`` cannot serve as ``role`` (module docstring); ``label``
     is the option (empty for a positional argument)."""
@@ -245,9 +262,11 @@ def check_path(label: str, value, role: str, what: str) -> None:
             raise BadArgumentError(f"{label} is a {'folder' if p.is_dir() else 'file'}, not a serial device")
         return
     if role == "name-or-file":
+        if not _looks_like_a_path(str(value)):
+            return                              # a built-in name: the loaders read it so, whatever is here
         if exists and p.is_dir():
             raise BadArgumentError(f"{label} is a folder; give a {what} or a built-in name")
-        if not exists and _looks_like_a_path(str(value)):
+        if not exists:
             raise BadArgumentError(f"{label}: no such file (a {what} or a built-in name)")
         return
     if role.startswith("in-"):
@@ -311,10 +330,10 @@ def check_paths(parser, args) -> None:
         if t.role == "port":             # the command checks it last, just before it opens it
             continue
         check_path(label, value, t.role, t.what)
-        if t.json and Path(value).is_file():
+        if t.json and _is_a_file(value, t.role):
             read_json_object(value, label, t.what)        # not a JSON object: one message naming it
     inputs = [(f"the input {label or t.what}", v) for label, v, t in found
-              if t.role in ("in-file", "in-any", "name-or-file") and Path(v).is_file()]
+              if t.role in ("in-file", "in-any", "name-or-file") and _is_a_file(v, t.role)]
     outputs = [(f"{label} {v}".strip(), v) for label, v, t in found if t.role == "out-file"]
     refuse_overwriting_inputs(outputs, inputs, hint="give the output another name")
 
@@ -373,24 +392,43 @@ def check_motor_step(step_deg: float, motor_step_deg: float, *, label: str = "--
 
 class removing_new_folder_on_failure:
     """Context manager: if ``folder`` does not exist on entry and the block fails (an exception,
-    KeyboardInterrupt/SIGTERM included), the folders this run created for it (``folder`` and its
-    missing parents) are removed with what was written into them, so that a refused or
-    interrupted command leaves nothing behind. A folder that existed is left alone."""
+    KeyboardInterrupt/SIGTERM included), ``folder`` is removed with what was written into it,
+    and so are the missing parent folders this run made for it (on entry, one by one) — each only
+    if empty, so that a concurrent run's output beside it is never touched. A refused or
+    interrupted command leaves nothing behind; a folder that existed is left alone."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
-        self.created = None                     # the outermost folder that does not exist yet
-        for p in (self.folder, *self.folder.absolute().parents):
-            if os.path.lexists(p):
-                break
-            self.created = p
+        self.leaf_is_new = not os.path.lexists(self.folder)
+        self.made: list = []                    # parents this run created, outermost first
 
     def __enter__(self):
+        if self.leaf_is_new:
+            missing = []
+            for p in self.folder.absolute().parents:
+                if os.path.lexists(p):
+                    break
+                missing.append(p)
+            for p in reversed(missing):
+                try:
+                    os.mkdir(p)
+                except FileExistsError:         # another run made it first: it is not ours
+                    continue
+                except OSError:
+                    break                       # the command reports what is wrong with the path
+                self.made.append(p)
         return self.folder
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None and self.created is not None and self.created.is_dir():
-            import shutil
+        if exc_type is None:
+            return False
+        import shutil
 
-            shutil.rmtree(self.created, ignore_errors=True)
+        if self.leaf_is_new and self.folder.is_dir():
+            shutil.rmtree(self.folder, ignore_errors=True)
+        for p in reversed(self.made):
+            try:
+                os.rmdir(p)                     # only if empty
+            except OSError:
+                break
         return False
