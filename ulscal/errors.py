@@ -6,6 +6,7 @@ Every error names the offending value or shape and, where it can, says what to d
 from __future__ import annotations
 
 import contextlib
+import json
 
 __all__ = [
     "UlscalError",
@@ -15,6 +16,7 @@ __all__ = [
     "TotalInternalReflectionError",
     "NotConvergedError",
     "document_errors",
+    "read_json_object",
 ]
 
 
@@ -58,3 +60,33 @@ def document_errors(source, error: type[Exception]):
         if isinstance(e, error):
             raise
         raise error(f"{source}: {e}") from None
+
+
+def read_json_object(path, error: type[Exception], what: str = "JSON file") -> dict:
+    """The JSON object in the file ``path``; every way reading it can fail is ``error`` naming the
+    file: unreadable, not UTF-8, not valid JSON, nested too deeply to parse, not an object.
+
+    Parameters
+    ----------
+    path : path
+    error : type
+        The caller's typed error (an `UlscalError` subclass taking one message).
+    what : str
+        What the file should be, for the messages ("device profile", "jig model" …).
+    """
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise error(f"{p}: not UTF-8 text ({e.reason} at byte {e.start}): it is not a {what}") from None
+    except json.JSONDecodeError as e:
+        raise error(f"{p}: not valid JSON: {e}") from None
+    except RecursionError:
+        raise error(f"{p}: nested too deeply to be a {what}") from None
+    except OSError as e:
+        raise error(f"{p}: cannot read: {e.strerror or e}") from None
+    if not isinstance(doc, dict):
+        raise error(f"{p}: (top level): expected a JSON object (a {what}); got {type(doc).__name__}")
+    return doc

@@ -643,6 +643,8 @@ def read_calibration(path, *, expect_serial: str | None = None) -> Calibration:
     except json.JSONDecodeError as e:
         raise CalibrationFileError(f"{p}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}); the file is "
                                    "corrupt or truncated: restore it or recalibrate") from None
+    except RecursionError:
+        raise CalibrationFileError(f"{p}: nested too deeply to be a calibration file; the file is corrupt") from None
     except CalibrationFileError as e:
         raise CalibrationFileError(f"{p}: {e}") from None
     try:

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ulscal.calib.errors import CalibrationError
+from ulscal.errors import read_json_object
 from ulscal.io.files import to_plain
 
 __all__ = ["Thresholds", "StationResult", "run_station", "rig_pose_from_image", "rig_slides_m",
@@ -184,10 +185,7 @@ def _station_inputs(images: Path, device: str, rig: str | None):
     if not meta_path.exists():
         raise CalibrationError(f"{meta_path}: missing: a station folder holds station.json, boards/, rig/ and head/ "
                                "(see `ulscal calibrate station --help`)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise CalibrationError(f"{meta_path}: not valid JSON: {e}") from None
+    meta = read_json_object(meta_path, CalibrationError, "station description")
     if meta.get("schema") != STATION_SCHEMA:
         raise CalibrationError(f"{meta_path}: schema is {meta.get('schema')!r}, expected {STATION_SCHEMA!r}")
     dev = load_device(device)

@@ -14,7 +14,6 @@ backlash compensated by its approach direction (`ulscal.scanner.assemble`).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -337,7 +336,8 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
 
     from ulscal.calib.calfile import read_calibration
     from ulscal.calib.errors import SerialNumberMismatch
-    from ulscal.errors import UlscalError
+    from ulscal.capture.errors import RawCaptureFormatError
+    from ulscal.errors import UlscalError, read_json_object
     from ulscal.io.clouds import write_cloud
     from ulscal.laser.peaks import detect_stripe
     from ulscal.optics.water import Water
@@ -349,8 +349,14 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
                                             *(("a file of the input scan folder", f) for f in sorted(scan_dir.rglob("*"))
                                               if not f.is_dir()),
                                             ("the calibration file --cal", cal_path)])
-    man = json.loads((scan_dir / "manifest.json").read_text())
+    if not (scan_dir / "manifest.json").is_file():
+        raise RawCaptureFormatError(f"{scan_dir}: no manifest.json: not a scan folder of `ulscal sim scan` "
+                                    "(manifest.json + frames/)")
+    man = read_json_object(scan_dir / "manifest.json", RawCaptureFormatError, "scan folder manifest")
     serial = man.get("serial_number")
+    if not isinstance(serial, str) or not serial:
+        raise RawCaptureFormatError(f"{scan_dir / 'manifest.json'}: no serial_number: not a manifest of "
+                                    "`ulscal sim scan`")
     try:
         cal = read_calibration(cal_path, expect_serial=serial)
     except SerialNumberMismatch as e:

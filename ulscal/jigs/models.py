@@ -85,7 +85,7 @@ from typing import Any
 
 import numpy as np
 
-from ulscal.errors import UlscalError
+from ulscal.errors import UlscalError, read_json_object
 from ulscal.geometry._checks import as_vectors
 from ulscal.geometry.transforms import R_from_rotvec, apply_points, invert, make_transform
 from ulscal.jigs.targets import target_from_dict
@@ -1318,10 +1318,5 @@ def load_jig(name_or_path: str | Path) -> JigModel:
     if not p.exists():
         raise JigModelError(f"no jig model {str(name_or_path)!r}; built-in: {', '.join(list_jigs()) or 'none'}, "
                             f"or give a path to a JSON file")
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise JigModelError(f"{p}: not valid JSON: {e}") from None
-    except OSError as e:
-        raise JigModelError(f"{p}: cannot read: {e}") from None
+    doc = read_json_object(p, JigModelError, "jig model")
     return jig_from_dict(doc, str(p), p.parent)

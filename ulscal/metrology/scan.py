@@ -21,12 +21,12 @@ present but unreadable, not JSON, or of another schema raises `MetaError`.
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ulscal.errors import read_json_object
 from ulscal.io.cloud_meta import CLOUD_META_SCHEMA
 from ulscal.metrology.errors import CloudInputError, MetaError
 
@@ -91,16 +91,9 @@ def load_meta(path) -> dict:
         Unreadable, not JSON, not an object, or another schema.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise MetaError(f"{path}: no such metadata file") from None
-    except OSError as e:
-        raise MetaError(f"{path}: cannot read the metadata file: {e}") from None
-    except json.JSONDecodeError as e:
-        raise MetaError(f"{path}: the metadata file is not valid JSON: {e}") from None
-    if not isinstance(doc, dict):
-        raise MetaError(f"{path}: the metadata must be a JSON object; got {type(doc).__name__}")
+    if not path.exists():
+        raise MetaError(f"{path}: no such metadata file")
+    doc = read_json_object(path, MetaError, "cloud metadata file")
     if doc.get("schema") != META_SCHEMA:
         raise MetaError(f"{path}: metadata schema is {doc.get('schema')!r}, expected {META_SCHEMA!r}")
     out = {k: doc.get(k, UNKNOWN) if doc.get(k) is not None else UNKNOWN for k in _META_KEYS}

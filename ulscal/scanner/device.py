@@ -15,7 +15,6 @@ pointing into the water) and converted here to the frame of the device behind th
 from __future__ import annotations
 
 import copy
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +22,7 @@ import numpy as np
 
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
-from ulscal.errors import UlscalError, document_errors
+from ulscal.errors import UlscalError, document_errors, read_json_object
 from ulscal.geometry.transforms import R_from_rotvec, invert, make_transform
 from ulscal.optics.flatport import FlatPort, PortLayer
 from ulscal.optics.glass import get_material
@@ -275,10 +274,7 @@ def load_device(name_or_path: str | Path = "uls100", overrides: dict | None = No
         raise DeviceProfileError(
             f"no device profile {name_or_path!r}; built-in: {', '.join(list_devices())}, or give a path to a JSON file"
         )
-    try:
-        doc = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise DeviceProfileError(f"{p}: not valid JSON: {e}") from None
+    doc = read_json_object(p, DeviceProfileError, "device profile")
     if overrides:
         doc = _deep_merge(doc, overrides)
     return _build(doc, str(p))

@@ -55,7 +55,7 @@ from typing import Callable
 
 import numpy as np
 
-from ulscal.errors import UlscalError
+from ulscal.errors import UlscalError, read_json_object
 from ulscal.geometry.se2 import oplus, wrap_angle
 from ulscal.msis.beams import NOMINAL_SOUND_SPEED_M_S, Beams, SonarInfo
 from ulscal.msis.poses import Poses
@@ -704,15 +704,7 @@ def load_msis_scene(name_or_path) -> MsisScene:
     if not p.is_file():
         raise SceneFormatError(f"no MSIS scene {s!r}: built-in scenes are {', '.join(list_msis_scenes()) or 'none'}, "
                                "or give the path of a JSON file (schema in jig_models/README.md)")
-    try:
-        d = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise SceneFormatError(f"{p}: not valid JSON: {e}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SceneFormatError(f"{p}: cannot read: {e}") from None
-    if not isinstance(d, dict):
-        raise SceneFormatError(f"{p}: (top level): expected a JSON object")
-    return scene_from_dict(d, str(p))
+    return scene_from_dict(read_json_object(p, SceneFormatError, "MSIS scene"), str(p))
 
 
 # ============================================================================= presets
