@@ -355,11 +355,15 @@ def read_nav_csv(path, *, noise: EkfNoise | None = None, xy0_m=(0.0, 0.0)) -> De
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise NavError(f"{path}: an empty navigation file")
-    head = [h.strip() for h in next(csv.reader(lines[:1]))]
+    try:
+        head = [h.strip() for h in next(csv.reader(lines[:1]))]
+        body = list(csv.reader(lines[1:]))
+    except csv.Error as e:                      # e.g. a field larger than the csv module's limit
+        raise NavError(f"{path}: not a navigation file (CSV: {e})") from None
     if all(c in head for c in _DVL_COLUMNS):
         cols = [head.index(c) for c in _DVL_COLUMNS]
         vals = []
-        for ln, r in enumerate(csv.reader(lines[1:]), start=2):
+        for ln, r in enumerate(body, start=2):
             try:
                 vals.append([float(r[c]) for c in cols])
             except (ValueError, IndexError):

@@ -163,7 +163,10 @@ def read_poses_csv(path) -> Poses:
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise PoseError(f"{path}: no poses")
-    rows = list(csv.reader(lines))
+    try:
+        rows = list(csv.reader(lines))
+    except csv.Error as e:                      # e.g. a field larger than the csv module's limit
+        raise PoseError(f"{path}: not a pose file (CSV: {e})") from None
     head = [h.strip() for h in rows[0]]
     need = ["time_s", "x_m", "y_m", "theta_rad"]
     missing = [h for h in need if h not in head]

@@ -159,6 +159,8 @@ class TcpLink(_Link):
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0):
+        if not 0 <= int(port) <= 65535:
+            raise EmulatorError(f"TCP port {port} is not 0..65535 (0: any free port)")
         try:
             ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -1,7 +1,8 @@
-"""Every JSON document the library reads — device profiles, jig models, calibration files, cloud
-metadata, MSIS scenes, station descriptions, scan-folder manifests — refuses a hostile file with
-its own typed error naming the file (an `UlscalError`, never a RecursionError or
-UnicodeDecodeError traceback), whether or not the command line checked it first."""
+"""Every document the library reads — device profiles, jig models, calibration files, cloud
+metadata, MSIS scenes, scan-folder manifests (JSON), pose and navigation files (CSV) — refuses a
+hostile file with its own typed error naming the file (an `UlscalError`, never a RecursionError,
+UnicodeDecodeError or csv.Error traceback), whether or not the command line checked it first; and
+the emulator refuses a TCP port that does not exist with its own error."""
 
 from __future__ import annotations
 
@@ -54,3 +55,22 @@ def test_a_scan_folder_with_a_hostile_manifest_is_refused_naming_it(tmp_path, ki
     with pytest.raises(UlscalError, match="manifest.json"):
         convert(scan, tmp_path / "cal.json", tmp_path / "out.ply")
     assert not (tmp_path / "out.ply").exists()
+
+
+@pytest.mark.parametrize("reader", ["poses", "nav"])
+def test_a_pose_or_navigation_file_with_a_huge_field_is_a_typed_error(tmp_path, reader):
+    from ulscal.msis.dead_reckoning import read_nav_csv
+    from ulscal.msis.poses import read_poses_csv
+
+    p = tmp_path / "track.csv"
+    p.write_text('time_s,x_m,y_m,theta_rad\n0,"' + "1" * 200_000 + '",0,0\n')       # beyond csv's field limit
+    with pytest.raises(UlscalError, match=r"track\.csv.*CSV"):
+        (read_poses_csv if reader == "poses" else read_nav_csv)(p)
+
+
+def test_the_emulator_refuses_a_tcp_port_that_does_not_exist():
+    from ulscal.sim.emulator import EmulatorError, TcpLink
+
+    with pytest.raises(EmulatorError, match="65535"):
+        TcpLink(port=99999)
+    assert issubclass(EmulatorError, UlscalError)
