@@ -173,7 +173,7 @@ def test_water_override_and_bad_inputs(scan, tmp_path, capsys):
     c = read_cloud(out)
     assert np.median(np.linalg.norm(c["xyz"] - truth_of(scan, c["frame"], c["row_px"]), axis=1)) > 1e-4
     # an unknown output format is refused before converting; so is an input that is no capture
-    assert main(["convert", str(scan["path"]), "--cal", str(scan["cal_path"]), "--out", str(tmp_path / "c.xyz"),
+    assert main(["convert", str(scan["path"]), "--cal", str(scan["cal_path"]), "--out", str(tmp_path / "c.txt"),
                  "--no-progress"]) == 2
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"\0" * 100)

@@ -40,7 +40,7 @@ def test_las_round_trip_within_resolution(tmp_path, cloud):
 
 def test_bad_files_and_formats(tmp_path, cloud):
     with pytest.raises(CloudFormatError, match="unknown cloud format"):
-        write_cloud(tmp_path / "c.xyz", cloud)
+        write_cloud(tmp_path / "c.txt", cloud)
     with pytest.raises(CloudFormatError, match=r"\(N, 3\)"):
         write_cloud(tmp_path / "c.ply", {"xyz": np.zeros((3, 2))})
     bad = tmp_path / "bad.las"

@@ -34,7 +34,7 @@ def test_errors_are_typed():
 def test_missing_file_and_unknown_format(tmp_path):
     with pytest.raises(CloudInputError, match="no such cloud file"):
         load_scan(tmp_path / "nope.ply")
-    bad = tmp_path / "scan.xyz"
+    bad = tmp_path / "scan.txt"
     bad.write_text("1 2 3\n")
     with pytest.raises(CloudInputError, match="unknown cloud format"):
         load_scan(bad)

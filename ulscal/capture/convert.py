@@ -19,13 +19,14 @@ from pathlib import Path
 
 from ulscal.capture.errors import ConvertWarning
 from ulscal.io.cloud_meta import cloud_meta_doc, cloud_meta_path, cloud_meta_text
+from ulscal.io.clouds import CLOUD_FORMATS
 from ulscal.io.files import refuse_overwriting_inputs
 
 __all__ = ["convert", "convert_capture", "convert_scan", "refuse_overwriting_convert_inputs", "check_cloud_path",
            "ConvertWarning", "CLOUD_SUFFIXES"]
 
-#: The cloud formats a conversion writes.
-CLOUD_SUFFIXES = (".ply", ".e57", ".las")
+#: The cloud formats a conversion writes (`ulscal.io.clouds.CLOUD_FORMATS`).
+CLOUD_SUFFIXES = CLOUD_FORMATS
 
 
 def refuse_overwriting_convert_inputs(out_path, inputs, *, option: str = "--out") -> None:
@@ -52,7 +53,7 @@ def check_cloud_path(out_path) -> Path:
 def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | None = None,
                     salinity_psu: float | None = None, allow_other_calibration: bool = False,
                     chunk_profiles: int = 256, compensate_backlash: bool = True, blur_correction: bool = True,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, cloud_options: dict | None = None) -> dict:
     """Convert a raw capture (``.ulsraw``) to a cloud file, in chunks of profiles.
 
     Memory stays flat while reading and triangulating (one chunk of profiles at a time); only
@@ -83,6 +84,9 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
         calibration's ``optics``, else a `ConvertWarning` says it was not done).
     progress : bool
         tqdm progress bar (profiles, points/s) on stderr.
+    cloud_options : dict, optional
+        Passed to `ulscal.io.clouds.write_cloud_chunks`: ``float32``, ``normals``,
+        ``bag_messages``, ``frame_id``.
 
     Returns
     -------
@@ -150,7 +154,7 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
                           calibration_checksum=cal.checksum, temperature_c=water.temperature_c,
                           salinity_psu=water.salinity_psu, n_water=n_water, source=src, n_points=n_pts,
                           n_profiles=n_prof, blur_correction=blur_correction and model.blur is not None)
-    write_cloud_chunks(out, parts, sidecars={cloud_meta_path(out): cloud_meta_text(meta)})
+    write_cloud_chunks(out, parts, sidecars={cloud_meta_path(out): cloud_meta_text(meta)}, **(cloud_options or {}))
     del parts
     t_write = time.perf_counter() - tw
     total = time.perf_counter() - t_start
@@ -297,7 +301,7 @@ def _chunk_points(chunk, cloud):
 
 
 def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_psu=None, blur_correction=True,
-                 progress=True) -> int:
+                 progress=True, cloud_options: dict | None = None) -> int:
     """Convert a scan folder written by ``ulscal sim scan`` (``manifest.json`` + frames) to a
     cloud file and its ``<out>.meta.json``.
 
@@ -310,7 +314,8 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
     cal_path : path
         Calibration file; must belong to the scan's device (serial number).
     out_path : path
-        ``.ply``, ``.e57`` or ``.las``.
+        A cloud format of `CLOUD_SUFFIXES` (``.ply``, ``.pcd``, ``.xyz``, ``.e57``, ``.las``,
+        ``.laz``, ``.mcap``).
     temperature_c, salinity_psu : float, optional
         Water; default: the scan's manifest.
     blur_correction : bool
@@ -407,13 +412,13 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
                           blur_correction=blur_correction and model.blur is not None)
     write_cloud(out, {"xyz": cloud.p_body, "intensity": intensity, "range_m": cloud.range_m,
                       "sigma_m": cloud.sigma_m, "frame": cloud.frame, "row_px": cloud.row_px},
-                sidecars={cloud_meta_path(out): cloud_meta_text(meta)})
+                sidecars={cloud_meta_path(out): cloud_meta_text(meta)}, **(cloud_options or {}))
     return n
 
 
 def convert(input_path, cal_path, out_path, *, temperature_c: float | None = None, salinity_psu: float | None = None,
             allow_other_calibration: bool = False, chunk_profiles: int = 256, blur_correction: bool = True,
-            progress: bool = True) -> dict:
+            progress: bool = True, cloud_options: dict | None = None) -> dict:
     """Convert a raw capture (`convert_capture`) or a scan folder (`convert_scan`), whichever
     ``input_path`` is; what ``ulscal convert INPUT`` runs.
 
@@ -433,7 +438,7 @@ def convert(input_path, cal_path, out_path, *, temperature_c: float | None = Non
     src = Path(input_path)
     if src.is_dir():
         n = convert_scan(src, cal_path, out_path, temperature_c=temperature_c, salinity_psu=salinity_psu,
-                         blur_correction=blur_correction, progress=progress)
+                         blur_correction=blur_correction, progress=progress, cloud_options=cloud_options)
         return {"input": str(src), "output": str(out_path), "n_points": n}
     if not src.exists():
         raise UlscalError(f"{src}: no such capture file or scan folder")
@@ -441,4 +446,4 @@ def convert(input_path, cal_path, out_path, *, temperature_c: float | None = Non
         raise UlscalError(f"{src}: neither a raw capture (.ulsraw) nor a scan folder (manifest.json + frames/)")
     return convert_capture(src, cal_path, out_path, temperature_c=temperature_c, salinity_psu=salinity_psu,
                            allow_other_calibration=allow_other_calibration, chunk_profiles=chunk_profiles,
-                           blur_correction=blur_correction, progress=progress)
+                           blur_correction=blur_correction, progress=progress, cloud_options=cloud_options)

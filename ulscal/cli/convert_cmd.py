@@ -1,4 +1,5 @@
-"""`ulscal convert`: a raw capture or a scan folder → a metric body-frame point cloud (PLY / E57 / LAS).
+"""`ulscal convert`: a raw capture or a scan folder → a metric body-frame point cloud (PLY / PCD /
+XYZ / E57 / LAS / LAZ / ROS 2 bag).
 
 Parses the arguments and prints; the stage itself is `ulscal.capture.convert` (`convert_capture`,
 `convert_scan`), the cloud's metadata sidecar `ulscal.io.cloud_meta`.
@@ -33,6 +34,16 @@ Stripe columns are corrected for the along-stripe lens blur (a slanted stripe fa
 course, as where the laser grazes a sphere, reads off its true course by up to 0.3 px) when the
 calibration has an 'optics' section; --no-blur-correction turns this off.
 
+Output formats (by the suffix of --out; see docs/cloud_formats.md): .ply (binary, every
+attribute), .pcd (binary, every attribute), .xyz (ASCII, x y z and the attributes, header
+comment), .e57 (xyz, intensity, scan pose), .las / .laz (xyz as 0.01 mm integers, intensity, the
+rest as extra bytes; .laz compressed), .mcap (ROS 2 bag of sensor_msgs/msg/PointCloud2 with
+float32 x y z intensity range sigma, one message per profile or per scan: --bag-messages).
+--float32 (PLY, PCD) stores x y z as float32 relative to the cloud's mean rounded to whole metres,
+recorded as coordinate_offset_m in the file header and in <out>.meta.json (ulscal's reader adds it
+back; other tools show coordinates relative to it); the default for .pcd where every point lies
+within 100 m of it (< 10 µm), --float64 turns it off. --normals adds nx ny nz (Open3D).
+
 Next to the cloud, <out>.meta.json records the device, calibration checksum, water (T, S,
 n_water), software version, time, source, number of points and profiles (the jig report reads it).
 Both are written into temp files and renamed into place together: an interrupted convert (Ctrl-C,
@@ -45,9 +56,10 @@ written)."""
 def add_convert_parser(sub) -> None:
     import argparse
 
-    from ulscal.cli.validate import COUNT, FINITE, NONNEG, PathArg
+    from ulscal.cli.validate import COUNT, FINITE, NONNEG, PathArg, Text
 
-    p = sub.add_parser("convert", help="raw capture or scan frames → metric point cloud (PLY with attributes, E57, LAS)",
+    p = sub.add_parser("convert", help="raw capture or scan frames → metric point cloud (PLY, PCD, XYZ, E57, LAS, LAZ, "
+                                       "ROS 2 bag)",
                        description=CONVERT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", metavar="INPUT", type=PathArg("in-any", "capture file or scan folder"),
                    help="raw capture (.ulsraw) or scan folder (manifest.json + frames/)")
@@ -55,7 +67,19 @@ def add_convert_parser(sub) -> None:
                    type=PathArg("in-file", "calibration file", json=True),
                    help="calibration file of the scanner (JSON); --calibration is the same option")
     p.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
-                   help="cloud to write: .ply, .e57 or .las")
+                   help="cloud to write: .ply, .pcd, .xyz, .e57, .las, .laz or .mcap (ROS 2 bag)")
+    prec = p.add_mutually_exclusive_group()
+    prec.add_argument("--float32", dest="float32", action="store_const", const=True, default=None,
+                      help=".ply / .pcd: x y z as float32 relative to the cloud's rounded mean (coordinate_offset_m "
+                           "in the header and the .meta.json; < 10 µm within 100 m of it). Default: .pcd float32 "
+                           "where that holds, .ply float64")
+    prec.add_argument("--float64", dest="float32", action="store_const", const=False,
+                      help=".ply / .pcd: x y z as float64 (absolute)")
+    p.add_argument("--normals", action="store_true", help="estimate normals (Open3D) and store them as nx ny nz")
+    p.add_argument("--bag-messages", choices=("profile", "scan"), default="profile",
+                   help=".mcap: one PointCloud2 message per profile or one per scan (default: %(default)s)")
+    p.add_argument("--frame-id", default="ulscal_body", metavar="NAME", type=Text("a ROS frame name"),
+                   help=".mcap: header.frame_id of the messages (default: %(default)s)")
     p.add_argument("--temperature-c", type=FINITE, help="water temperature, °C (default: the scan's record)")
     p.add_argument("--salinity-psu", type=NONNEG, help="water salinity, PSU (default: the scan's record)")
     p.add_argument("--allow-other-calibration", action="store_true",
@@ -77,15 +101,19 @@ def run_convert_cmd(args) -> int:
     from ulscal.capture.convert import convert
     from ulscal.errors import UlscalError
     from ulscal.io.cloud_meta import cloud_meta_path
+    from ulscal.io.clouds import check_cloud_options
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             _check_scan_folder(args.input)
+            check_cloud_options(args.out, float32=args.float32, bag_messages=args.bag_messages)
             summary = convert(args.input, args.cal, args.out, temperature_c=args.temperature_c,
                               salinity_psu=args.salinity_psu, allow_other_calibration=args.allow_other_calibration,
                               chunk_profiles=args.chunk_profiles, blur_correction=not args.no_blur_correction,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress,
+                              cloud_options={"float32": args.float32, "normals": args.normals,
+                                             "bag_messages": args.bag_messages, "frame_id": args.frame_id})
         except (UlscalError, OSError, json.JSONDecodeError, KeyError) as e:
             _print_warnings(caught)
             print(f"ulscal convert: error: {e}", file=sys.stderr)

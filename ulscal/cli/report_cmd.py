@@ -29,7 +29,7 @@ def add_report_parser(sub) -> None:
     p = sub.add_parser("report", help="test-jig measurement report of a scan (HTML + JSON + plots)",
                        description=REPORT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scan", metavar="SCAN", type=PathArg("in-file", "cloud file"),
-                   help="the scan cloud: .ply, .e57 or .las (body frame, m)")
+                   help="the scan cloud: .ply, .pcd, .xyz, .e57, .las, .laz or .mcap (body frame, m)")
     p.add_argument("--jig", required=True, metavar="JIG", type=PathArg("name-or-file", "jig model"),
                    help="jig model: a built-in name (e.g. test_jig) or a JSON file in jig_models/")
     p.add_argument("--out", required=True, metavar="DIR", type=PathArg("out-dir"), help="output folder (created)")

@@ -113,7 +113,8 @@ def add_scan_parser(sub) -> None:
                    help="how long to keep re-establishing a lost link, s (default: %(default)s)")
     p.add_argument("--no-convert", action="store_true", help="do not convert the capture to a cloud at the end")
     p.add_argument("--cloud", metavar="FILE", default=None, type=PathArg("out-file"),
-                   help="cloud to write at the end: .ply, .e57 or .las (default: the capture's name with .ply)")
+                   help="cloud to write at the end: .ply, .pcd, .xyz, .e57, .las, .laz or .mcap (ROS 2 bag) (default: the "
+                        "capture's name with .ply)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the session summary as JSON")
     _add_sim_options(p)

@@ -1,4 +1,5 @@
-"""Point-cloud files: binary PLY with attributes, E57 with the scan pose, LAS — writers and readers.
+"""Point-cloud files: binary PLY and PCD with attributes, XYZ, E57 with the scan pose, LAS / LAZ,
+ROS 2 bags (MCAP) of PointCloud2 — writers and readers.
 
 A cloud is exchanged as a dict of arrays: ``xyz`` (N, 3) float64 in metres (body frame) and
 any per-point attributes of length N (``intensity``, ``sigma_m``, ``range_m``, ``frame``,
@@ -10,11 +11,17 @@ any per-point attributes of length N (``intensity``, ``sigma_m``, ``range_m``, `
   (rotation quaternion w, x, y, z and translation) in the scan header; other attributes are not
   part of the E57 standard and are not written.
 - **LAS 1.4** (point format 6) through laspy: x/y/z as scaled integers (scale 1e-5 m = 0.01 mm)
-  and intensity (uint16); other attributes go to extra bytes.
+  and intensity (uint16); other attributes go to extra bytes. **LAZ** is the same, compressed
+  by laspy's lazrs backend.
+- **PCD** (binary), **XYZ** (ASCII), **ROS 2 bags** (``.mcap``), float32 coordinates relative to
+  an offset (PLY, PCD: ``float32=True``) and normals (``normals=True``, any format): see
+  `ulscal.io.cloud_formats`. A float32 file records its ``coordinate_offset_m`` in its header and
+  in the ``.meta.json`` sidecar; `read_cloud` adds it back.
 
-`write_cloud_chunks` writes a cloud held as a list of chunks without joining them: PLY is
-streamed by numpy in the layout Open3D writes (a few times faster than Open3D's writer for
-clouds of millions of points), E57 and LAS join the chunks and use `write_cloud`.
+`write_cloud_chunks` writes a cloud held as a list of chunks without joining them: PLY, PCD and
+XYZ are streamed by numpy (PLY in the layout Open3D writes, a few times faster than Open3D's
+writer for clouds of millions of points), E57, LAS, LAZ and bags join the chunks and use
+`write_cloud`.
 
 Every format is written atomically: into a hidden temp file beside the target with the target's
 suffix (``.NAME.tmp-XXXXXXXX.las``: the libraries pick the format from the name), fsync'ed and
@@ -26,11 +33,13 @@ or SIGTERM leaves the previous file (and sidecars) as they were and no temp file
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_cloud", "write_cloud_chunks", "read_cloud", "CloudFormatError"]
+__all__ = ["write_cloud", "write_cloud_chunks", "read_cloud", "check_cloud_options", "CloudFormatError",
+           "CLOUD_FORMATS"]
 
 from ulscal.errors import UlscalError
 
@@ -50,8 +59,15 @@ def _check(cloud: dict) -> int:
     return n
 
 
-def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None = None) -> Path:
-    """Write a cloud; the format follows the suffix (.ply, .e57, .las).
+#: The cloud formats `write_cloud` writes and `read_cloud` reads, by suffix.
+CLOUD_FORMATS = (".ply", ".pcd", ".xyz", ".e57", ".las", ".laz", ".mcap")
+_STREAMED = (".ply", ".pcd", ".xyz")
+
+
+def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None = None, float32: bool | None = None,
+                normals: bool = False, bag_messages: str = "profile", frame_id: str | None = None) -> Path:
+    """Write a cloud; the format follows the suffix (`CLOUD_FORMATS`: .ply, .pcd, .xyz, .e57,
+    .las, .laz, .mcap).
 
     Every format is written into a hidden temp file in the same folder (with the same suffix),
     fsync'ed and renamed onto ``path`` (`ulscal.io.files.atomic_paths`): the file is the
@@ -60,51 +76,96 @@ def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None =
     ``T_world_body`` (4×4) is the scan's pose, stored in the E57 scan header (and ignored by the
     other formats, whose points stay in the body frame). ``sidecars`` (path → bytes or str) are
     files that describe the cloud, e.g. its ``.meta.json``: written with it, all or none, in the
-    order of `atomic_paths` (a stale sidecar never sits beside a new cloud)."""
+    order of `atomic_paths` (a stale sidecar never sits beside a new cloud).
+
+    ``float32`` (PLY, PCD): coordinates as float32 relative to the cloud's rounded mean, recorded
+    as ``coordinate_offset_m`` in the header and in a ``.meta.json`` sidecar; None (default):
+    PCD float32 where every point lies within 100 m of the offset (< 10 µm), else float64; the
+    other formats as they are (PLY float64). ``normals``: add
+    ``nx ny nz`` estimated by Open3D. ``bag_messages`` (``"profile"`` or ``"scan"``) and
+    ``frame_id`` (default ``ulscal_body``): the PointCloud2 messages of a ``.mcap`` bag
+    (`ulscal.io.cloud_formats`)."""
     path = Path(path)
     _check(cloud)
-    writer = _writer(path)
+    writer = _writer(path, float32, bag_messages)
+    if normals or path.suffix.lower() in (".pcd", ".xyz") or float32:
+        return write_cloud_chunks(path, [cloud], T_world_body=T_world_body, sidecars=sidecars, float32=float32,
+                                  normals=normals, bag_messages=bag_messages, frame_id=frame_id)
     with _atomic_cloud(path, sidecars) as tmp:
         if writer is _write_e57:
             writer(tmp, cloud, T_world_body)
+        elif writer is _write_bag:
+            writer(path, tmp, cloud, per=bag_messages, frame_id=frame_id)
         else:
             writer(tmp, cloud)
     return path
 
 
-def _writer(path: Path):
+def check_cloud_options(path, *, float32: bool | None = None, bag_messages: str = "profile") -> None:
+    """A `CloudFormatError` for an unknown format or options it does not take (checked before
+    any work, e.g. by ``ulscal convert``)."""
+    path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".ply":
-        return _write_ply
-    if suffix == ".e57":
-        return _write_e57
-    if suffix == ".las":
-        return _write_las
-    raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
+    if suffix not in CLOUD_FORMATS:
+        raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use {', '.join(CLOUD_FORMATS)}")
+    if float32 and suffix not in (".ply", ".pcd"):
+        raise CloudFormatError(f"{path}: float32 coordinates are written to .ply and .pcd only, not {suffix!r}")
+    if bag_messages not in ("profile", "scan"):
+        raise CloudFormatError(f"{path}: bag messages per {bag_messages!r}; use 'profile' or 'scan'")
 
+
+def _writer(path: Path, float32: bool | None = None, bag_messages: str = "profile"):
+    """The writer of ``path``'s format (None for those only `write_cloud_chunks` streams)."""
+    check_cloud_options(path, float32=float32, bag_messages=bag_messages)
+    suffix = path.suffix.lower()
+    return {".ply": _write_ply, ".e57": _write_e57, ".las": _write_las, ".laz": _write_las,
+            ".mcap": _write_bag}.get(suffix)
+
+
+def _write_bag(path, tmp, cloud, **options):
+    from ulscal.io.cloud_formats import write_bag
+
+    write_bag(path, tmp, cloud, **options)
 
 
 @contextlib.contextmanager
-def _atomic_cloud(path: Path, sidecars: dict | None):
+def _atomic_cloud(path: Path, sidecars: dict | None, offset=None):
     """A temp path for the cloud; on a clean exit the sidecars are written beside their own
-    temp paths and everything is committed together (`atomic_paths`, mode 0o644)."""
+    temp paths and everything is committed together (`atomic_paths`, mode 0o644). A float32
+    cloud's ``offset`` is added to its ``.meta.json`` sidecars as ``coordinate_offset_m``."""
     from ulscal.io.files import atomic_paths
 
     sidecars = {Path(k): v for k, v in (sidecars or {}).items()}
+    if offset is not None:
+        sidecars = {k: _with_offset(k, v, offset) for k, v in sidecars.items()}
     with atomic_paths(path, *sidecars, mode=0o644) as temps:
         yield temps[0]
         for tmp, data in zip(temps[1:], sidecars.values()):
             tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else bytes(data))
 
 
-def write_cloud_chunks(path, chunks, *, T_world_body=None, sidecars: dict | None = None) -> Path:
+def _with_offset(path: Path, data, offset):
+    if not path.name.endswith(".meta.json"):
+        return data
+    from ulscal.io.cloud_meta import cloud_meta_text
+
+    doc = json.loads(data)
+    if not isinstance(doc, dict):
+        raise CloudFormatError(f"{path}: the metadata sidecar is not a JSON object")
+    return cloud_meta_text({**doc, "coordinate_offset_m": [float(v) for v in offset]})
+
+
+def write_cloud_chunks(path, chunks, *, T_world_body=None, sidecars: dict | None = None, float32: bool | None = None,
+                       normals: bool = False, bag_messages: str = "profile", frame_id: str | None = None) -> Path:
     """Write a cloud given as a sequence of chunks, each a dict like `write_cloud`'s with the
     same keys (in the same order) and kinds of values.
 
-    PLY is streamed chunk by chunk — binary little endian, ``x y z`` and float attributes as
-    ``double``, integer and boolean attributes as ``int`` (int32; values outside its range are
-    refused), the layout Open3D writes and reads. Memory: the chunks plus one chunk's record
-    array. E57 and LAS join the chunks and call `write_cloud` (``T_world_body`` as there).
+    PLY and PCD are streamed chunk by chunk — binary little endian, ``x y z`` (``double``, or
+    ``float`` relative to the offset with ``float32``) and float attributes as ``double``,
+    integer and boolean attributes as ``int`` (int32; values outside its range are refused), for
+    PLY the layout Open3D writes and reads; XYZ as ASCII lines. Memory: the chunks plus one
+    chunk's record array (with ``normals``: a normal per point). E57, LAS, LAZ and bags join the
+    chunks and call `write_cloud` (``T_world_body``, ``bag_messages``, ``frame_id`` as there).
     Every format goes through a temp file, fsync and rename, with its ``sidecars``, as in
     `write_cloud`: the file is the previous one or the complete new one.
     """
@@ -120,63 +181,49 @@ def write_cloud_chunks(path, chunks, *, T_world_body=None, sidecars: dict | None
         if list(c) != keys:
             raise CloudFormatError(f"{path}: chunk {k} has keys {list(c)}, chunk 0 has {keys}")
         _check(c)
+    from ulscal.io import cloud_formats as cf
+
     suffix = path.suffix.lower()
-    if suffix in (".e57", ".las"):
-        return write_cloud(path, {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in keys},
-                           T_world_body=T_world_body, sidecars=sidecars)
-    if suffix != ".ply":
-        raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
-    attrs = [k for k in keys if k != "xyz"]
-    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
-    for k in attrs:
-        kinds = {np.asarray(c[k]).dtype.kind for c in chunks}
-        if kinds <= set("f"):
-            fields.append((k, "<f8"))
-        elif kinds <= set("iub"):
-            fields.append((k, "<i4"))
+    _writer(path, float32, bag_messages)
+    if normals:
+        chunks = cf.add_normals(chunks)
+    if suffix not in _STREAMED:
+        return write_cloud(path, {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in chunks[0]},
+                           T_world_body=T_world_body, sidecars=sidecars, bag_messages=bag_messages,
+                           frame_id=frame_id)
+    auto = float32 is None and suffix == ".pcd"
+    offset = cf.coordinate_offset(path, chunks, required=not auto) if float32 or auto else None
+    float32 = offset is not None
+    with _atomic_cloud(path, sidecars, offset) as tmp, open(tmp, "wb") as f:
+        if suffix == ".xyz":
+            cf.write_xyz_chunks(path, f, chunks)
         else:
-            raise CloudFormatError(f"{path}: attribute {k!r} must be all float or all integer; got kinds {kinds}")
-        if not k.isidentifier():
-            raise CloudFormatError(f"{path}: attribute name {k!r} is not a valid PLY property name")
-    n = sum(np.asarray(c["xyz"]).shape[0] for c in chunks)
-    names = {"<f8": "double", "<i4": "int"}
-    header = ("ply\nformat binary_little_endian 1.0\ncomment Created by ulscal\n" f"element vertex {n}\n"
-              + "".join(f"property {names[t]} {name}\n" for name, t in fields) + "end_header\n")
-    dt = np.dtype(fields)
-    lim = np.iinfo(np.int32)
-    with _atomic_cloud(path, sidecars) as tmp, open(tmp, "wb") as f:
-        f.write(header.encode("ascii"))
-        for c in chunks:
-            xyz = np.asarray(c["xyz"], dtype=np.float64)
-            rec = np.empty(xyz.shape[0], dtype=dt)
-            rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-            for k in attrs:
-                a = np.asarray(c[k])
-                if dt[k] == np.dtype("<i4") and a.size and (a.min() < lim.min or a.max() > lim.max):
-                    raise CloudFormatError(f"{path}: integer attribute {k!r} exceeds the int32 range of PLY int")
-                rec[k] = a
-            f.write(rec.data)
+            fields = cf.record_layout(path, chunks, float32=float32)
+            n = sum(np.asarray(c["xyz"]).shape[0] for c in chunks)
+            f.write((cf.ply_header if suffix == ".ply" else cf.pcd_header)(n, fields, offset))
+            cf.stream_records(path, f, chunks, fields, np.zeros(3) if offset is None else offset)
     return path
 
 
 def read_cloud(path) -> dict:
-    """Read a cloud written by `write_cloud` (or any PLY/E57/LAS with x, y, z)."""
+    """Read a cloud written by `write_cloud` (or any PLY/PCD/XYZ/E57/LAS/LAZ with x, y, z, or
+    ROS 2 bag of PointCloud2); the coordinate offset of a float32 file is added back."""
+    from ulscal.io import cloud_formats as cf
+
     path = Path(path)
     if not path.exists():
         raise CloudFormatError(f"{path}: no such file")
     suffix = path.suffix.lower()
+    readers = {".ply": _read_ply, ".pcd": cf.read_pcd, ".xyz": cf.read_xyz, ".e57": _read_e57, ".las": _read_las,
+               ".laz": _read_las, ".mcap": cf.read_bag}
+    if suffix not in readers:
+        raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use {', '.join(CLOUD_FORMATS)}")
     try:
-        if suffix == ".ply":
-            return _read_ply(path)
-        if suffix == ".e57":
-            return _read_e57(path)
-        if suffix == ".las":
-            return _read_las(path)
+        return readers[suffix](path)
     except CloudFormatError:
         raise
     except Exception as e:   # the libraries raise many types for a corrupt file
         raise CloudFormatError(f"{path}: not a readable {suffix[1:].upper()} cloud: {e}") from None
-    raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use .ply, .e57 or .las")
 
 
 # ----------------------------------------------------------------------------- PLY
@@ -203,7 +250,7 @@ _PLY_MAX_HEADER = 1 << 16
 
 
 def _ply_header(path: Path, data: bytes):
-    """``(format, elements, body offset)`` of a PLY file; ``elements`` is a list of
+    """``(format, elements, body offset, coordinate offset (3,))`` of a PLY file; ``elements`` is a list of
     ``(name, count, [(prop, numpy type code) | (prop, None) for a list property])``."""
     end = data.find(b"end_header", 0, _PLY_MAX_HEADER)
     if not data.startswith(b"ply") or end < 0:
@@ -211,9 +258,13 @@ def _ply_header(path: Path, data: bytes):
     nl = data.find(b"\n", end)
     if nl < 0:
         raise CloudFormatError(f"{path}: the PLY header is cut off")
-    fmt, elements = None, []
+    from ulscal.io.cloud_formats import header_offset
+
+    fmt, elements, offset = None, [], np.zeros(3)
     for raw in data[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
+        if w and w[0] == "comment" and header_offset(raw) is not None:
+            offset = header_offset(raw)
         if not w or w[0] in ("comment", "obj_info"):
             continue
         if w[0] == "format" and len(w) >= 2:
@@ -229,7 +280,7 @@ def _ply_header(path: Path, data: bytes):
     if fmt not in _PLY_FORMATS:
         raise CloudFormatError(f"{path}: PLY format {fmt!r}: ulscal reads ascii, binary_little_endian and "
                                "binary_big_endian")
-    return fmt, elements, nl + 1
+    return fmt, elements, nl + 1, offset
 
 
 def _read_ply(path):
@@ -238,7 +289,7 @@ def _read_ply(path):
     property becomes an attribute of its own name (``nx``, ``red`` …), ``x y z`` the points."""
     path = Path(path)
     data = path.read_bytes()
-    fmt, elements, off = _ply_header(path, data)
+    fmt, elements, off, offset = _ply_header(path, data)
     names = [e[0] for e in elements]
     if "vertex" not in names:
         raise CloudFormatError(f"{path}: no vertex element in the PLY file")
@@ -265,7 +316,7 @@ def _read_ply(path):
                                    f"{have}; the file is damaged (copy it again or re-export it)")
         rec = np.frombuffer(data, dtype=dt, count=n, offset=off)
         cols = {p: rec[p] for p, _ in props}
-    out = {"xyz": np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64)}
+    out = {"xyz": np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64) + offset}
     for p, t in props:
         if p not in ("x", "y", "z"):
             out[p] = cols[p].astype(np.dtype(t).newbyteorder("="))
