@@ -162,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_scan_parser(sub)
     add_sim_device_parser(sub)
+    from ulscal.cli.device_cmd import add_device_parser
+
+    add_device_parser(sub)
     from ulscal.cli.msis_cmd import add_msis_parser
 
     add_msis_parser(sub)
