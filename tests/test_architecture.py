@@ -82,7 +82,14 @@ def imports_of(tree: ast.AST, module: str, is_package: bool) -> list[tuple[str, 
     return [(n, line) for n, line in found if n == "ulscal" or n.startswith("ulscal.")]
 
 
+#: Modules that count as part of another unit: ``ulscal/__main__.py`` (``python -m ulscal``) is an
+#: entry point of the command line, like the ``ulscal`` console script, so it is ``ulscal.cli``.
+UNIT_OF = {"ulscal.__main__": "ulscal.cli"}
+
+
 def package_of(name: str) -> str:
+    if name in UNIT_OF:
+        return UNIT_OF[name]
     parts = name.split(".")
     return ".".join(parts[:2])
 

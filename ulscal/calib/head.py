@@ -87,6 +87,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import least_squares
 
+from ulscal import data_dir
 from ulscal.calib.errors import CalibrationError
 from ulscal.camera.pinhole import CameraModel
 from ulscal.camera.refractive import RefractiveCamera
@@ -102,7 +103,7 @@ __all__ = [
     "zero_offset_deg_from", "FIXTURE_DIR", "SCHEMA", "RESULT_KIND",
 ]
 
-FIXTURE_DIR = Path(__file__).resolve().parents[2] / "jig_models"
+FIXTURE_DIR = data_dir("jig_models")
 SCHEMA = "ulscal.head_fixture/1"
 RESULT_KIND = "ulscal.head_calibration/1"
 

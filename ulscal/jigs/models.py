@@ -85,6 +85,7 @@ from typing import Any
 
 import numpy as np
 
+from ulscal import data_dir
 from ulscal.errors import UlscalError, read_json_object
 from ulscal.geometry._checks import as_vectors
 from ulscal.geometry.transforms import R_from_rotvec, apply_points, invert, make_transform
@@ -96,7 +97,7 @@ __all__ = [
     "KINDS", "SHAPES", "FEATURE_KINDS",
 ]
 
-JIG_DIR = Path(__file__).resolve().parents[2] / "jig_models"
+JIG_DIR = data_dir("jig_models")
 SCHEMA = "ulscal.jig/1"
 SURFACE_TOL_M = 5e-6
 KINDS = ("calibration_rig", "test_jig", "scene")

@@ -55,6 +55,7 @@ from typing import Callable
 
 import numpy as np
 
+from ulscal import data_dir
 from ulscal.errors import UlscalError, read_json_object
 from ulscal.geometry.se2 import oplus, wrap_angle
 from ulscal.msis.beams import NOMINAL_SOUND_SPEED_M_S, Beams, SonarInfo
@@ -80,7 +81,7 @@ TARGET_REF_RANGE_M = 10.0
 #: A polyline vertex is a corner when the angle between its two walls is at most this, degrees.
 CORNER_MAX_ANGLE_DEG = 170.0
 SCENE_SCHEMA = "ulscal.msis_scene/1"
-SCENE_DIR = Path(__file__).resolve().parents[2] / "jig_models"
+SCENE_DIR = data_dir("jig_models")
 #: Beams rendered together (and the unit of the random streams: a chunk's draws depend only on
 #: the seed and the chunk's index, so results do not depend on memory).
 CHUNK_BEAMS = 64
