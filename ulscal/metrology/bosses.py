@@ -66,6 +66,8 @@ Method (jig frame, per boss)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
+from typing import NamedTuple
 
 import numpy as np
 
@@ -492,6 +494,259 @@ def _locate(p, c_nom, R, hx, hy, height, origin, search_m: float = _LOCATE_SEARC
     return c, ""
 
 
+def _cut_to_reach(tree, c_nominal, hx, hy, height, p_jig, sigma_m, frame, d_jig):
+    """The points within reach of every selection of `measure_boss`, by its k-d tree.
+
+    The ball about the nominal face centre ``c_nominal`` (3,), m, holds the search (±45 mm) plus
+    the local fan-plane margin (25 mm) around the footprint (half sizes ``hx``, ``hy``, m), and
+    from 16 mm before the face to the plate ``height`` m behind it. Returns ``p_jig`` (M, 3)
+    and ``sigma_m`` (M,), ``frame`` (M,), ``d_jig`` (M, 3) cut alike (None stays None), in the
+    points' order.
+    """
+    reach = float(np.linalg.norm([hx + _LOCATE_SEARCH_M + 0.025, hy + _LOCATE_SEARCH_M + 0.025,
+                                  height + 0.016]))
+    keep = np.sort(np.asarray(tree.query_ball_point(c_nominal, reach), dtype=np.int64))
+    p_jig = np.asarray(p_jig)[keep]
+    sigma_m = None if sigma_m is None else np.asarray(sigma_m)[keep]
+    frame = None if frame is None else np.asarray(frame)[keep]
+    d_jig = None if d_jig is None else np.asarray(d_jig)[keep]
+    return p_jig, sigma_m, frame, d_jig
+
+
+class _BossSamples(NamedTuple):
+    """The scan points around one located boss face (n of them) and their rays.
+
+    ``P`` (n, 3) jig frame, m; ``Q`` (n, 3) boss frame about the located face centre, m; ``W``
+    (n,) toward the scanner, m (plate at −height); ``S`` (n,) reported σ, m, or None; ``F``
+    (n,) profile ids or None; ``D`` (n, 3) unit ray directions; ``fan_planes`` the local
+    `FanPlanes` the rays run in (None without profiles or with given rays).
+    """
+
+    P: np.ndarray
+    Q: np.ndarray
+    W: np.ndarray
+    S: np.ndarray | None
+    F: np.ndarray | None
+    D: np.ndarray
+    fan_planes: FanPlanes | None
+
+
+def _boss_samples(p_jig, sigma_m, frame, d_jig, c_face, R, hx, hy, height, margin_mm, origin_jig, axis_jig,
+                  global_planes):
+    """The points within ``margin_mm`` of the footprint about the located face centre ``c_face``
+    (3,), m, with their ray directions (module docstring, 2); boss axes ``R`` (3, 3) (columns),
+    half sizes ``hx``, ``hy`` and full ``height`` of the boss, m.
+
+    Returns
+    -------
+    samples : _BossSamples or None
+        None if fewer than 30 points are there.
+    message : str
+        Why not ("" with samples).
+    """
+    q = (p_jig - c_face) @ R                         # boss frame, origin at the located face centre
+    w = -q[:, 2]                                    # toward the scanner; plate at −height
+    M = margin_mm * 1e-3
+    cand = (np.abs(q[:, 0]) < hx + M) & (np.abs(q[:, 1]) < hy + M) & (w > -height - 8e-3) & (w < 8e-3)
+    if cand.sum() < 30:
+        return None, f"only {int(cand.sum())} scan points near the boss"
+    P, Q, W = p_jig[cand], q[cand], w[cand]
+    S = None if sigma_m is None else np.asarray(sigma_m, dtype=float)[cand]
+    F = None if frame is None else np.asarray(frame)[cand]
+    fan_planes = None
+    if d_jig is not None:
+        D = np.asarray(d_jig, dtype=float)[cand]
+    elif F is None:
+        D = profile_ray_directions(P, None, origin_jig)
+    else:
+        # local fan planes: the profiles' points within 25 mm around the footprint
+        wide = (np.abs(q[:, 0]) < hx + 0.025) & (np.abs(q[:, 1]) < hy + 0.025) & (w > -height - 0.01) & (w < 0.01)
+        extra = None if global_planes is None else (global_planes.ids, global_planes.centroids)
+        fan_planes = profile_fan_planes(p_jig[wide], np.asarray(frame)[wide], origin=origin_jig, axis=axis_jig,
+                                        min_spread_m=2e-3, extra=extra)
+        D = profile_ray_directions(P, F, origin_jig, fan_planes)
+    return _BossSamples(P, Q, W, S, F, D, fan_planes), ""
+
+
+def _face_and_plate_fits(smp: _BossSamples, hx, hy, height, origin_jig):
+    """Robust planes of the face (footprint shrunk by 2.5 mm, > 5 mm above the plate) and of the
+    plate ring 3–10 mm outside the footprint (module docstring, 1).
+
+    Returns the masks ``inner`` and ``ring`` (n,) of the samples and the two fits
+    (`ulscal.metrology.fits.robust_plane`; falsy where a plane was not found).
+    """
+    P, Q, W = smp.P, smp.Q, smp.W
+    outside = np.maximum(np.abs(Q[:, 0]) - hx, np.abs(Q[:, 1]) - hy)
+    ring = (outside > 3e-3) & (np.abs(W + height) < 5e-3)
+    inner = (np.abs(Q[:, 0]) < hx - 2.5e-3) & (np.abs(Q[:, 1]) < hy - 2.5e-3) & (W > -height + 5e-3)
+    pf = robust_plane(P[inner], toward=origin_jig)
+    pp = robust_plane(P[ring], toward=origin_jig)
+    return inner, ring, pf, pp
+
+
+def _heights_and_noise(smp: _BossSamples, n, inner, ring, pf, pp):
+    """Heights of face and plate along the model normal ``n`` (3,) and every sample's σ along
+    its ray (module docstring, 3).
+
+    Returns
+    -------
+    dF, dP : float
+        Mean heights ``n · x`` of the face and plate inliers, m.
+    rf, rp : ndarray, shape (n_face,), (n_plate,)
+        The inliers' residuals about them, m.
+    sig : ndarray, shape (n,)
+        σ of every sample along its ray, m.
+    scale : float
+        ``sig / S`` (nan without reported σ).
+    """
+    P, D, S = smp.P, smp.D, smp.S
+    rf_all = P[inner][pf.mask] @ n
+    rp_all = P[ring][pp.mask] @ n
+    dF, dP = float(np.mean(rf_all)), float(np.mean(rp_all))
+    rf, rp = rf_all - dF, rp_all - dP
+    cos_f = np.abs(D[inner][pf.mask] @ n)
+    cos_p = np.abs(D[ring][pp.mask] @ n)
+    if S is not None:
+        z = np.concatenate([rf / (S[inner][pf.mask] * cos_f), rp / (S[ring][pp.mask] * cos_p)])
+        scale = max(float(np.sqrt(np.mean(z ** 2))), _MIN_NOISE_SCALE)
+        sig = S * scale
+    else:
+        scale = float("nan")
+        s_ray = float(np.sqrt(np.mean(np.concatenate([(rf / cos_f) ** 2, (rp / cos_p) ** 2]))))
+        sig = np.full(P.shape[0], s_ray)
+    return dF, dP, rf, rp, sig, scale
+
+
+def _face_edges(c0, R, hx, hy, nF, dF_, nP, dP_, P, D, sig, F, fan_planes):
+    """The four edges of the face about its centre ``c0`` (3,), m, on the face plane
+    ``nF · x = dF_`` over the plate ``nP · x = dP_`` (module docstring, 3).
+
+    Returns the edges (``"+x"``, ``"-x"``, ``"+y"``, ``"-y"`` → `EdgeEstimate`, offsets in mm)
+    and the boss axes projected into the face plane (0, 1 → unit (3,)).
+    """
+    edges, axes = {}, {}
+    for a, (h_a, h_o) in enumerate(((hx, hy), (hy, hx))):
+        m_ax = R[:, a] - (R[:, a] @ nF) * nF
+        m_ax /= np.linalg.norm(m_ax)
+        axes[a] = m_ax
+        for sgn, lab in ((1, "+"), (-1, "-")):
+            m = sgn * m_ax
+            g = np.cross(nF, m)
+            e0 = c0 + h_a * m
+            res = _edge_posterior(P, D, sig, F, m, g, e0, (nF, dF_), (nP, dP_), h_o - 3e-3, fan_planes)
+            name = f"{lab}{'xy'[a]}"
+            if res is None:
+                edges[name] = EdgeEstimate(name, float("nan"), float("nan"), 0, 0, False, "no samples at the edge")
+                continue
+            mean, sd, n_e, n_w, edge_mass = res
+            ok = edge_mass < 0.01 and sd < 2.5e-3
+            edges[name] = EdgeEstimate(name, mean * 1e3, sd * 1e3, n_e, n_w, ok,
+                                       "" if ok else f"edge not confined (σ {sd * 1e3:.2f} mm, "
+                                                      f"{edge_mass:.0%} of the posterior at the window's ends)")
+    return edges, axes
+
+
+def _face_centre(edges, axes, c0, hx, hy, s_size):
+    """The face centre from its edges (module docstring, 4), about ``c0`` (3,), m; ``s_size`` is
+    the face size's σ, m.
+
+    Returns the centre (3,), m, its covariance (3, 3), m², the face widths (mm, with
+    ``"sigma_x"``, ``"sigma_y"``) and ""; or None, None, the widths so far and why not.
+    """
+    centre = c0.copy()
+    cov = np.zeros((3, 3))
+    widths = {}
+    for a, ax_name in ((0, "x"), (1, "y")):
+        ep, em = edges[f"+{ax_name}"], edges[f"-{ax_name}"]
+        h_a = (hx, hy)[a]
+        lit_p, lit_m = ep.n_wall_points >= _MIN_WALL, em.n_wall_points >= _MIN_WALL
+        if ep.ok and em.ok:
+            widths[ax_name] = 2 * h_a * 1e3 + ep.offset_mm + em.offset_mm
+            widths[f"sigma_{ax_name}"] = float(np.hypot(ep.sigma_mm, em.sigma_mm))
+        if ep.ok and em.ok and lit_p == lit_m:       # alike: the midpoint (a common bias cancels)
+            off = 0.5e-3 * (ep.offset_mm - em.offset_mm)
+            s_off = 0.5e-3 * float(np.hypot(ep.sigma_mm, em.sigma_mm))
+        elif ep.ok or em.ok:                          # one lit and one bracketed, or only one
+            e, sg = ((ep, 1.0) if (ep.ok and (lit_p or not em.ok)) else (em, -1.0))
+            off, s_off = sg * e.offset_mm * 1e-3, float(np.hypot(e.sigma_mm * 1e-3, 0.5 * s_size))
+        else:
+            return None, None, widths, (f"neither {ax_name} edge of the face is determined "
+                                        f"({ep.message}; {em.message})")
+        centre = centre + off * axes[a]
+        cov += s_off ** 2 * np.outer(axes[a], axes[a])
+    return centre, cov, widths, ""
+
+
+def _solve_at_heights(dF_, dP_, c_face, R, hx, hy, nF, nP, P, D, sig, F, fan_planes, s_size):
+    """Edges and centre of a face for given heights of face and plate (the nuisance parameters).
+
+    ``dF_``, ``dP_``: heights ``nF · x`` of the face and ``nP · x`` of the plate, m; ``c_face``
+    (3,) the located face centre, m; ``P``, ``D``, ``sig``, ``F`` the samples (`_BossSamples`)
+    and their σ, m; ``s_size`` the face size's σ, m.
+
+    Returns
+    -------
+    edges, centre, cov, widths, message
+        As `_face_edges` and `_face_centre` (centre and cov None where an axis has no edge).
+    """
+    c0 = c_face - (nF @ c_face - dF_) * nF           # nominal centre projected onto the face plane
+    edges, axes = _face_edges(c0, R, hx, hy, nF, dF_, nP, dP_, P, D, sig, F, fan_planes)
+    centre, cov, widths, msg = _face_centre(edges, axes, c0, hx, hy, s_size)
+    return edges, centre, cov, widths, msg
+
+
+def _marginalise_heights(solve, dF, dP, rf, rp):
+    """``solve(dF_, dP_)`` (`_solve_at_heights` for one boss) on 3 × 3 Gauss–Hermite nodes of the
+    face and plate heights ``dF``, ``dP`` (m), whose σ is that of the mean of their residuals
+    ``rf``, ``rp`` (m).
+
+    Returns the 9 runs as (weight, ``solve`` result); the first is at ``dF``, ``dP``.
+    """
+    sF, sP = float(np.std(rf)) / np.sqrt(rf.size), float(np.std(rp)) / np.sqrt(rp.size)
+    nodes = ((0.0, 2.0 / 3.0), (np.sqrt(3.0), 1.0 / 6.0), (-np.sqrt(3.0), 1.0 / 6.0))
+    runs = []
+    for xf, wf in nodes:
+        for xp, wp in nodes:
+            runs.append((wf * wp, solve(dF + xf * sF, dP + xp * sP)))
+    return runs
+
+
+def _combine_runs(runs, R, loc):
+    """Law of total variance over the runs of `_marginalise_heights` (all with a centre).
+
+    ``loc`` (3,) is the located face centre relative to the nominal one, m: the edge offsets
+    are turned into offsets from the nominal edges. Returns the centre (3,), m, its covariance
+    (3, 3), m², and the mixed edges (name → `EdgeEstimate`, mm).
+    """
+    w = np.array([r[0] for r in runs])
+    C = np.array([r[1][1] for r in runs])
+    centre = w @ C
+    cov = sum(wi * (r[1][2] + np.outer(ci - centre, ci - centre)) for wi, r, ci in zip(w, runs, C))
+    mixed = {}
+    for name, e0_ in runs[0][1][0].items():
+        ax_v = R[:, "xy".index(name[1])] * (1.0 if name[0] == "+" else -1.0)
+        offs = np.array([r[1][0][name].offset_mm for r in runs]) + 1e3 * float(loc @ ax_v)
+        sds = np.array([r[1][0][name].sigma_mm for r in runs])
+        mu = float(w @ offs)
+        mixed[name] = EdgeEstimate(name, mu, float(np.sqrt(w @ (sds ** 2 + (offs - mu) ** 2))), e0_.n_points,
+                                   e0_.n_wall_points, e0_.ok, e0_.message)
+    return centre, cov, mixed
+
+
+def _implausible(height_m, height, widths, hx, hy) -> list:
+    """What makes the measured face not this boss's: a height ``height_m`` (m) outside half to
+    one and a half the nominal ``height``, or a width (``widths``, mm) more than 3 mm + 3 σ off
+    the nominal ``2 hx``, ``2 hy`` (m). Returns the messages (empty: plausible)."""
+    bad = []
+    if not 0.5 * height < height_m < 1.5 * height:
+        bad.append(f"face {height_m * 1e3:.2f} mm above the plate (nominal {height * 1e3:.0f})")
+    for ax_name, h_a in (("x", hx), ("y", hy)):
+        wv = widths.get(ax_name)
+        if wv is not None and abs(wv - 2e3 * h_a) > 3.0 + 3.0 * widths[f"sigma_{ax_name}"]:
+            bad.append(f"face {wv:.2f} mm wide along {ax_name} (nominal {2e3 * h_a:.0f})")
+    return bad
+
+
 def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None, d_jig=None,
                  global_planes: FanPlanes | None = None, size_sigma_mm: float = 0.02,
                  margin_mm: float = 10.0, tree=None) -> BossMeasurement:
@@ -539,152 +794,40 @@ def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None,
     c_nominal = T[:3, 3] - hz * R[:, 2]
     out = BossMeasurement(boss.name, False, centre_nominal_jig_m=c_nominal.copy())
     if tree is not None:
-        # the farthest reach of any selection below: the search (±45 mm) plus the local fan-plane
-        # margin (25 mm) around the footprint, and from 16 mm before the face to the plate behind it
-        reach = float(np.linalg.norm([hx + _LOCATE_SEARCH_M + 0.025, hy + _LOCATE_SEARCH_M + 0.025,
-                                      height + 0.016]))
-        keep = np.sort(np.asarray(tree.query_ball_point(c_nominal, reach), dtype=np.int64))
-        p_jig = np.asarray(p_jig)[keep]
-        sigma_m = None if sigma_m is None else np.asarray(sigma_m)[keep]
-        frame = None if frame is None else np.asarray(frame)[keep]
-        d_jig = None if d_jig is None else np.asarray(d_jig)[keep]
+        p_jig, sigma_m, frame, d_jig = _cut_to_reach(tree, c_nominal, hx, hy, height, p_jig, sigma_m, frame, d_jig)
     c_face, msg = _locate(p_jig, c_nominal, R, hx, hy, height, origin_jig)
     if c_face is None:
         out.message = msg
         return out
-    q = (p_jig - c_face) @ R                         # boss frame, origin at the located face centre
-    w = -q[:, 2]                                    # toward the scanner; plate at −height
-    M = margin_mm * 1e-3
-    cand = (np.abs(q[:, 0]) < hx + M) & (np.abs(q[:, 1]) < hy + M) & (w > -height - 8e-3) & (w < 8e-3)
-    if cand.sum() < 30:
-        out.message = f"only {int(cand.sum())} scan points near the boss"
+    smp, msg = _boss_samples(p_jig, sigma_m, frame, d_jig, c_face, R, hx, hy, height, margin_mm, origin_jig,
+                             axis_jig, global_planes)
+    if smp is None:
+        out.message = msg
         return out
-    P, Q, W = p_jig[cand], q[cand], w[cand]
-    S = None if sigma_m is None else np.asarray(sigma_m, dtype=float)[cand]
-    F = None if frame is None else np.asarray(frame)[cand]
-    fan_planes = None
-    if d_jig is not None:
-        D = np.asarray(d_jig, dtype=float)[cand]
-    elif F is None:
-        D = profile_ray_directions(P, None, origin_jig)
-    else:
-        # local fan planes: the profiles' points within 25 mm around the footprint
-        wide = (np.abs(q[:, 0]) < hx + 0.025) & (np.abs(q[:, 1]) < hy + 0.025) & (w > -height - 0.01) & (w < 0.01)
-        extra = None if global_planes is None else (global_planes.ids, global_planes.centroids)
-        fan_planes = profile_fan_planes(p_jig[wide], np.asarray(frame)[wide], origin=origin_jig, axis=axis_jig,
-                                        min_spread_m=2e-3, extra=extra)
-        D = profile_ray_directions(P, F, origin_jig, fan_planes)
-    outside = np.maximum(np.abs(Q[:, 0]) - hx, np.abs(Q[:, 1]) - hy)
-    ring = (outside > 3e-3) & (np.abs(W + height) < 5e-3)
-    inner = (np.abs(Q[:, 0]) < hx - 2.5e-3) & (np.abs(Q[:, 1]) < hy - 2.5e-3) & (W > -height + 5e-3)
-    pf = robust_plane(P[inner], toward=origin_jig)
-    pp = robust_plane(P[ring], toward=origin_jig)
+    inner, ring, pf, pp = _face_and_plate_fits(smp, hx, hy, height, origin_jig)
     if not pf or not pp:
         out.message = f"face plane: {pf if not pf else 'ok'}; plate plane: {pp if not pp else 'ok'}"
         return out
     # The edge model uses the registered model's directions (far better determined by the whole
     # jig than by one 30 mm face) and the fitted heights of the face and the plate along them.
     nF = nP = -R[:, 2]
-    rf_all = P[inner][pf.mask] @ nF
-    rp_all = P[ring][pp.mask] @ nP
-    dF, dP = float(np.mean(rf_all)), float(np.mean(rp_all))
-    rf, rp = rf_all - dF, rp_all - dP
-    cos_f = np.abs(D[inner][pf.mask] @ nF)
-    cos_p = np.abs(D[ring][pp.mask] @ nP)
-    if S is not None:
-        z = np.concatenate([rf / (S[inner][pf.mask] * cos_f), rp / (S[ring][pp.mask] * cos_p)])
-        scale = max(float(np.sqrt(np.mean(z ** 2))), _MIN_NOISE_SCALE)
-        sig = S * scale
-    else:
-        scale = float("nan")
-        s_ray = float(np.sqrt(np.mean(np.concatenate([(rf / cos_f) ** 2, (rp / cos_p) ** 2]))))
-        sig = np.full(P.shape[0], s_ray)
-    s_size = size_sigma_mm * 1e-3
-
-    def solve(dF_, dP_):
-        """Edges and centre for given face and plate heights (the nuisance parameters)."""
-        c0 = c_face - (nF @ c_face - dF_) * nF           # nominal centre projected onto the face plane
-        edges, axes = {}, {}
-        for a, (h_a, h_o) in enumerate(((hx, hy), (hy, hx))):
-            m_ax = R[:, a] - (R[:, a] @ nF) * nF
-            m_ax /= np.linalg.norm(m_ax)
-            axes[a] = m_ax
-            for sgn, lab in ((1, "+"), (-1, "-")):
-                m = sgn * m_ax
-                g = np.cross(nF, m)
-                e0 = c0 + h_a * m
-                res = _edge_posterior(P, D, sig, F, m, g, e0, (nF, dF_), (nP, dP_), h_o - 3e-3, fan_planes)
-                name = f"{lab}{'xy'[a]}"
-                if res is None:
-                    edges[name] = EdgeEstimate(name, float("nan"), float("nan"), 0, 0, False, "no samples at the edge")
-                    continue
-                mean, sd, n_e, n_w, edge_mass = res
-                ok = edge_mass < 0.01 and sd < 2.5e-3
-                edges[name] = EdgeEstimate(name, mean * 1e3, sd * 1e3, n_e, n_w, ok,
-                                           "" if ok else f"edge not confined (σ {sd * 1e3:.2f} mm, "
-                                                          f"{edge_mass:.0%} of the posterior at the window's ends)")
-        centre = c0.copy()
-        cov = np.zeros((3, 3))
-        widths = {}
-        for a, ax_name in ((0, "x"), (1, "y")):
-            ep, em = edges[f"+{ax_name}"], edges[f"-{ax_name}"]
-            h_a = (hx, hy)[a]
-            lit_p, lit_m = ep.n_wall_points >= _MIN_WALL, em.n_wall_points >= _MIN_WALL
-            if ep.ok and em.ok:
-                widths[ax_name] = 2 * h_a * 1e3 + ep.offset_mm + em.offset_mm
-                widths[f"sigma_{ax_name}"] = float(np.hypot(ep.sigma_mm, em.sigma_mm))
-            if ep.ok and em.ok and lit_p == lit_m:       # alike: the midpoint (a common bias cancels)
-                off = 0.5e-3 * (ep.offset_mm - em.offset_mm)
-                s_off = 0.5e-3 * float(np.hypot(ep.sigma_mm, em.sigma_mm))
-            elif ep.ok or em.ok:                          # one lit and one bracketed, or only one
-                e, sg = ((ep, 1.0) if (ep.ok and (lit_p or not em.ok)) else (em, -1.0))
-                off, s_off = sg * e.offset_mm * 1e-3, float(np.hypot(e.sigma_mm * 1e-3, 0.5 * s_size))
-            else:
-                return edges, None, None, widths, (f"neither {ax_name} edge of the face is determined "
-                                                   f"({ep.message}; {em.message})")
-            centre = centre + off * axes[a]
-            cov += s_off ** 2 * np.outer(axes[a], axes[a])
-        return edges, centre, cov, widths, ""
-
+    dF, dP, rf, rp, sig, scale = _heights_and_noise(smp, nF, inner, ring, pf, pp)
     # The heights of the face and the plate are themselves uncertain (σ/√N of their fits) and
     # move every ray crossing; marginalise over them (3 × 3 Gauss–Hermite nodes) and combine by
     # the law of total variance, so the edges of one boss share the same height errors.
-    n_face, n_plate = rf.size, rp.size
-    sF, sP = float(np.std(rf)) / np.sqrt(n_face), float(np.std(rp)) / np.sqrt(n_plate)
-    nodes = ((0.0, 2.0 / 3.0), (np.sqrt(3.0), 1.0 / 6.0), (-np.sqrt(3.0), 1.0 / 6.0))
-    runs = []
-    for xf, wf in nodes:
-        for xp, wp in nodes:
-            runs.append((wf * wp, solve(dF + xf * sF, dP + xp * sP)))
+    solve = partial(_solve_at_heights, c_face=c_face, R=R, hx=hx, hy=hy, nF=nF, nP=nP, P=smp.P, D=smp.D, sig=sig,
+                    F=smp.F, fan_planes=smp.fan_planes, s_size=size_sigma_mm * 1e-3)
+    runs = _marginalise_heights(solve, dF, dP, rf, rp)
     edges, centre, cov, widths, msg = runs[0][1]
     if centre is None or any(r[1][1] is None for r in runs):
         out.edges = edges
         out.message = msg or next(r[1][4] for r in runs if r[1][1] is None)
         return out
-    w = np.array([r[0] for r in runs])
-    C = np.array([r[1][1] for r in runs])
-    centre = w @ C
-    cov = sum(wi * (r[1][2] + np.outer(ci - centre, ci - centre)) for wi, r, ci in zip(w, runs, C))
-    mixed = {}
-    loc = c_face - c_nominal                       # the located face centre relative to the nominal
-    for name, e0_ in edges.items():
-        ax_v = R[:, "xy".index(name[1])] * (1.0 if name[0] == "+" else -1.0)
-        offs = np.array([r[1][0][name].offset_mm for r in runs]) + 1e3 * float(loc @ ax_v)
-        sds = np.array([r[1][0][name].sigma_mm for r in runs])
-        mu = float(w @ offs)
-        mixed[name] = EdgeEstimate(name, mu, float(np.sqrt(w @ (sds ** 2 + (offs - mu) ** 2))), e0_.n_points,
-                                   e0_.n_wall_points, e0_.ok, e0_.message)
-    edges = mixed
+    centre, cov, edges = _combine_runs(runs, R, c_face - c_nominal)
     out.ok = True
     # sanity: a face that is not 10 mm proud of its plate or not about 30 mm wide is not this boss
     height_m = float(nP @ centre - dP)
-    bad = []
-    if not 0.5 * height < height_m < 1.5 * height:
-        bad.append(f"face {height_m * 1e3:.2f} mm above the plate (nominal {height * 1e3:.0f})")
-    for ax_name, h_a in (("x", hx), ("y", hy)):
-        wv = widths.get(ax_name)
-        if wv is not None and abs(wv - 2e3 * h_a) > 3.0 + 3.0 * widths[f"sigma_{ax_name}"]:
-            bad.append(f"face {wv:.2f} mm wide along {ax_name} (nominal {2e3 * h_a:.0f})")
+    bad = _implausible(height_m, height, widths, hx, hy)
     if bad:
         out.ok = False
         out.message = "implausible boss face: " + "; ".join(bad)
@@ -693,8 +836,8 @@ def measure_boss(p_jig, sigma_m, boss, *, origin_jig, axis_jig=None, frame=None,
     out.face_normal_jig = pf.normal
     out.face_rms_m = float(pf.fit.rms_m)
     out.plate_rms_m = float(pp.fit.rms_m)
-    out.n_face_points = int(n_face)
-    out.n_plate_points = int(n_plate)
+    out.n_face_points = int(rf.size)
+    out.n_plate_points = int(rp.size)
     out.height_m = height_m
     out.width_mm = widths
     out.edges = edges

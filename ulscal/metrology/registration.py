@@ -302,6 +302,136 @@ def _pose_covariance(p_body, T, tgt: "_Target", d_in):
     return Ai @ meat @ Ai * (m / max(m - 6, 1)), cond
 
 
+def _checked_points(p_body, coarse: str) -> np.ndarray:
+    """The finite rows (M, 3) of the scan points ``p_body`` (N, 3), m; raises `RegistrationError`
+    on another shape or fewer than 200 finite points, `ValueError` on an unknown ``coarse``."""
+    p = np.asarray(p_body, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise RegistrationError(f"scan points must have shape (N, 3); got {p.shape}")
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if p.shape[0] < 200:
+        raise RegistrationError(f"only {p.shape[0]} finite scan points: too few to register (need ≥ 200)")
+    if coarse not in ("auto", "mount", "fpfh"):
+        raise ValueError(f"coarse must be 'auto', 'mount' or 'fpfh'; got {coarse!r}")
+    return p
+
+
+def _inlier_distance(sigma_m) -> float:
+    """The final inlier distance, m: max(6 mm, 3 × the median finite ``sigma_m`` (N,), m)."""
+    d_in = 0.006
+    if sigma_m is not None:
+        s = np.asarray(sigma_m, dtype=float)
+        s = s[np.isfinite(s)]
+        if s.size:
+            d_in = max(d_in, 3.0 * float(np.median(s)))
+    return d_in
+
+
+def _coarse_pose(p, src, model: ModelPoints, tgt: _Target, T0, given: str, coarse: str, sched, d_in, seed, say):
+    """The best start (module docstring, 2), refined by ICP on the subsample ``src`` (n, 3), m.
+
+    From ``T0`` (4, 4) (named ``given``) and/or from FPFH + RANSAC on all the points ``p``
+    (M, 3), as ``coarse`` says. Returns (origin name, ``T_jig_body`` (4, 4), fitness, inlier
+    RMS, m) of the candidate with the highest fitness.
+    """
+    candidates = []
+    if coarse in ("auto", "mount"):
+        T, _ = _icp(src, tgt, T0, sched)
+        candidates.append((given, T) + _evaluate(src, tgt, T, d_in))
+    if coarse == "fpfh" or (coarse == "auto" and candidates[0][2] < 0.8):
+        say("coarse search by FPFH features and RANSAC (the mounting pose does not fit)")
+        try:
+            Tf = _fpfh(p, model, seed)
+            T, _ = _icp(src, tgt, Tf, sched)
+            candidates.append(("fpfh", T) + _evaluate(src, tgt, T, d_in))
+        except RuntimeError as e:          # pragma: no cover - Open3D internal failure
+            if coarse == "fpfh":
+                raise RegistrationError(f"FPFH + RANSAC failed: {e}") from None
+    return max(candidates, key=lambda c: c[2])
+
+
+def _restart(src, tgt: _Target, T, rmse, sched, d_in, rng_verify):
+    """One uniqueness restart (module docstring, 4) from ``T`` (4, 4) turned by 2–5° about a
+    random axis and shifted by up to ±30 mm (three draws from ``rng_verify``, in that order).
+
+    Returns the converged pose (4, 4), its fitness and inlier RMS (m) on ``src`` (n, 3), and
+    the record of `RegistrationResult.verify` (``same_pose``: no point of ``src`` moved further
+    than max(0.25 mm, ``rmse``)).
+    """
+    rv = rng_verify.normal(size=3)
+    rv *= np.radians(rng_verify.uniform(2.0, 5.0)) / np.linalg.norm(rv)
+    dt = rng_verify.uniform(-0.03, 0.03, 3)
+    T_start = make_transform(R_from_rotvec(rv), dt) @ T
+    Tk, _ = _icp(src, tgt, T_start, sched)
+    fk, rk = _evaluate(src, tgt, Tk, d_in)
+    dmm, ddeg = pose_difference(T, Tk)
+    shift_mm = float(np.max(np.linalg.norm(apply_points(Tk, src) - apply_points(T, src), axis=1))) * 1e3
+    same = shift_mm <= max(_SAME_SHIFT_MM, rmse * 1e3)
+    record = {"start_offset_mm": float(np.linalg.norm(dt) * 1e3),
+              "start_rotation_deg": float(np.degrees(np.linalg.norm(rv))),
+              "converged_offset_mm": dmm, "converged_rotation_deg": ddeg,
+              "converged_point_shift_mm": shift_mm, "fitness": fk, "same_pose": bool(same)}
+    return Tk, fk, rk, record
+
+
+def _verify_unique(src, tgt: _Target, T, fit, rmse, origin: str, sched, d_in, n_verify: int, rng_verify):
+    """``n_verify`` restarts from ``T`` (4, 4); a better pose found is adopted and checked once more.
+
+    Returns the pose (4, 4), its fitness and inlier RMS (m), its origin name, the restarts'
+    records (of the last round) and the notes. Raises `RegistrationError` when a restart settles
+    elsewhere with a fitness as good (within 0.02): the scan does not single out one pose.
+    """
+    notes = []
+    verify = []
+    for _round in range(2):
+        verify = []
+        better = None
+        for _k in range(n_verify):
+            Tk, fk, rk, rec = _restart(src, tgt, T, rmse, sched, d_in, rng_verify)
+            verify.append(rec)
+            if not rec["same_pose"]:
+                if fk > fit + 0.02 and (better is None or fk > better[1]):
+                    better = (Tk, fk, rk)
+                elif fk >= fit - 0.02:
+                    raise RegistrationError(
+                        f"ambiguous registration: a restart {rec['start_offset_mm']:.0f} mm / "
+                        f"{rec['start_rotation_deg']:.1f}° away settles {rec['converged_offset_mm']:.2f} mm / "
+                        f"{rec['converged_rotation_deg']:.3f}° from the solution (scan points up to "
+                        f"{rec['converged_point_shift_mm']:.2f} mm apart) with a fitness as good ({fk:.3f} vs "
+                        f"{fit:.3f}): the scan does not single out one pose of the jig",
+                        {"fitness": fit, "verify": verify})
+        if better is None:
+            break
+        notes.append(f"a restart found a better pose (fitness {better[1]:.3f} > {fit:.3f}); adopted")
+        T, fit, rmse = better
+        origin = "verify"
+    return T, fit, rmse, origin, verify, notes
+
+
+def _final_fit(p, rng, final_points: int, tgt: _Target, T, d_in):
+    """The last ICP stage on at most ``final_points`` of the points ``p`` (M, 3) (drawn from
+    ``rng`` if there are more), from ``T`` (4, 4), and the figures of merit on that subsample.
+
+    Returns the subsample (n, 3), the pose (4, 4), fitness, inlier RMS (m), the pose covariance
+    (6, 6) and its conditioning, and the notes. Raises `RegistrationError` if ill-conditioned.
+    """
+    big = p if p.shape[0] <= final_points else p[rng.choice(p.shape[0], final_points, replace=False)]
+    T_final, _ = _icp(big, tgt, T, (d_in,), iters=30)
+    dmm, ddeg = pose_difference(T, T_final)
+    notes = []
+    if dmm > 5 * _SAME_MM or ddeg > 5 * _SAME_DEG:
+        notes.append(f"the final fit on {big.shape[0]} points moved the pose by {dmm:.3f} mm / {ddeg:.4f}°")
+    T = T_final
+    fit, rmse = _evaluate(big, tgt, T, d_in)
+    cov, cond = _pose_covariance(big, T, tgt, d_in)
+    if not cond > 1e-6:
+        raise RegistrationError(
+            f"the registration is ill-conditioned (eigenvalue ratio {cond:.2e}): the scanned surfaces do not fix "
+            f"all six degrees of freedom of the pose (e.g. only one flat plate was scanned)",
+            {"conditioning": cond, "fitness": fit})
+    return big, T, fit, rmse, cov, cond, notes
+
+
 def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_verify: int = 3,
              seed: int = 0, max_points: int = 8000, final_points: int = 30000,
              min_fitness: float = 0.3, progress=None) -> RegistrationResult:
@@ -342,101 +472,30 @@ def register(p_body, jig, *, T_init=None, coarse: str = "auto", sigma_m=None, n_
         (the scan does not constrain all six degrees of freedom), or ambiguous (restarts
         settle on different poses that fit as well).
     """
-    p = np.asarray(p_body, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise RegistrationError(f"scan points must have shape (N, 3); got {p.shape}")
-    p = p[np.all(np.isfinite(p), axis=1)]
-    if p.shape[0] < 200:
-        raise RegistrationError(f"only {p.shape[0]} finite scan points: too few to register (need ≥ 200)")
-    if coarse not in ("auto", "mount", "fpfh"):
-        raise ValueError(f"coarse must be 'auto', 'mount' or 'fpfh'; got {coarse!r}")
+    p = _checked_points(p_body, coarse)
     rng = np.random.default_rng([seed, 1])        # subsamples: independent of the restarts
     rng_verify = np.random.default_rng([seed, 2])
     model = model_points(jig)
     tgt = _target(model)
     src = p[rng.choice(p.shape[0], min(max_points, p.shape[0]), replace=False)]
-    d_in = 0.006
-    if sigma_m is not None:
-        s = np.asarray(sigma_m, dtype=float)
-        s = s[np.isfinite(s)]
-        if s.size:
-            d_in = max(d_in, 3.0 * float(np.median(s)))
+    d_in = _inlier_distance(sigma_m)
     sched = tuple(x for x in _SCHEDULE_M if x > d_in) + (d_in,)
     T0 = np.asarray(jig.mount["T_jig_body"] if T_init is None else T_init, dtype=float)
     given = "given" if T_init is not None else "mount"
-
-    candidates = []
-    if coarse in ("auto", "mount"):
-        T, _ = _icp(src, tgt, T0, sched)
-        candidates.append((given, T) + _evaluate(src, tgt, T, d_in))
     say = progress or (lambda msg: None)
-    if coarse == "fpfh" or (coarse == "auto" and candidates[0][2] < 0.8):
-        say("coarse search by FPFH features and RANSAC (the mounting pose does not fit)")
-        try:
-            Tf = _fpfh(p, model, seed)
-            T, _ = _icp(src, tgt, Tf, sched)
-            candidates.append(("fpfh", T) + _evaluate(src, tgt, T, d_in))
-        except RuntimeError as e:          # pragma: no cover - Open3D internal failure
-            if coarse == "fpfh":
-                raise RegistrationError(f"FPFH + RANSAC failed: {e}") from None
-    origin, T, fit, rmse = max(candidates, key=lambda c: c[2])
+    origin, T, fit, rmse = _coarse_pose(p, src, model, tgt, T0, given, coarse, sched, d_in, seed, say)
     if not fit >= min_fitness:
         raise RegistrationError(
             f"only {fit:.1%} of the scan lies within {d_in * 1e3:.1f} mm of the jig model '{jig.name}' after "
             f"registration (need ≥ {min_fitness:.0%}): is this a scan of that jig, in metres, in the body frame?",
             {"fitness": fit, "inlier_rmse_mm": rmse * 1e3, "coarse": origin})
-
-    notes = []
-    verify = []
     say(f"{n_verify} restarts to check that the pose is unique")
-    for _round in range(2):
-        verify = []
-        better = None
-        for k in range(n_verify):
-            rv = rng_verify.normal(size=3)
-            rv *= np.radians(rng_verify.uniform(2.0, 5.0)) / np.linalg.norm(rv)
-            dt = rng_verify.uniform(-0.03, 0.03, 3)
-            T_start = make_transform(R_from_rotvec(rv), dt) @ T
-            Tk, _ = _icp(src, tgt, T_start, sched)
-            fk, rk = _evaluate(src, tgt, Tk, d_in)
-            dmm, ddeg = pose_difference(T, Tk)
-            shift_mm = float(np.max(np.linalg.norm(apply_points(Tk, src) - apply_points(T, src), axis=1))) * 1e3
-            same = shift_mm <= max(_SAME_SHIFT_MM, rmse * 1e3)
-            verify.append({"start_offset_mm": float(np.linalg.norm(dt) * 1e3),
-                           "start_rotation_deg": float(np.degrees(np.linalg.norm(rv))),
-                           "converged_offset_mm": dmm, "converged_rotation_deg": ddeg,
-                           "converged_point_shift_mm": shift_mm, "fitness": fk, "same_pose": bool(same)})
-            if not same:
-                if fk > fit + 0.02 and (better is None or fk > better[1]):
-                    better = (Tk, fk, rk)
-                elif fk >= fit - 0.02:
-                    raise RegistrationError(
-                        f"ambiguous registration: a restart {verify[-1]['start_offset_mm']:.0f} mm / "
-                        f"{verify[-1]['start_rotation_deg']:.1f}° away settles {dmm:.2f} mm / {ddeg:.3f}° from the "
-                        f"solution (scan points up to {shift_mm:.2f} mm apart) with a fitness as good ({fk:.3f} vs {fit:.3f}): the scan does not single out "
-                        f"one pose of the jig", {"fitness": fit, "verify": verify})
-        if better is None:
-            break
-        notes.append(f"a restart found a better pose (fitness {better[1]:.3f} > {fit:.3f}); adopted")
-        T, fit, rmse = better
-        origin = "verify"
-
+    T, fit, rmse, origin, verify, notes = _verify_unique(src, tgt, T, fit, rmse, origin, sched, d_in, n_verify,
+                                                         rng_verify)
     # final fit on a larger subsample, then the figures of merit on it
     say("final fit")
-    big = p if p.shape[0] <= final_points else p[rng.choice(p.shape[0], final_points, replace=False)]
-    src_big = big
-    T_final, _ = _icp(src_big, tgt, T, (d_in,), iters=30)
-    dmm, ddeg = pose_difference(T, T_final)
-    if dmm > 5 * _SAME_MM or ddeg > 5 * _SAME_DEG:
-        notes.append(f"the final fit on {big.shape[0]} points moved the pose by {dmm:.3f} mm / {ddeg:.4f}°")
-    T = T_final
-    fit, rmse = _evaluate(src_big, tgt, T, d_in)
-    cov, cond = _pose_covariance(big, T, tgt, d_in)
-    if not cond > 1e-6:
-        raise RegistrationError(
-            f"the registration is ill-conditioned (eigenvalue ratio {cond:.2e}): the scanned surfaces do not fix "
-            f"all six degrees of freedom of the pose (e.g. only one flat plate was scanned)",
-            {"conditioning": cond, "fitness": fit})
+    big, T, fit, rmse, cov, cond, final_notes = _final_fit(p, rng, final_points, tgt, T, d_in)
+    notes += final_notes
     spread = [(v["converged_offset_mm"], v["converged_rotation_deg"]) for v in verify if v["same_pose"]]
     return RegistrationResult(
         T_jig_body=T, fitness=fit, inlier_rmse_m=rmse, inlier_distance_m=d_in, n_points=int(big.shape[0]),

@@ -71,6 +71,98 @@ class SyntheticScan:
     head_angles_deg: np.ndarray
 
 
+def _scan_scene(jig, T_jig_body, device: str):
+    """The device and its head kinematics, the true pose ``T_jig_body`` (4, 4) (default: the
+    jig's mount) and the jig mesh in the body frame, ready for ray casting."""
+    from ulscal.scanner.device import load_device
+    from ulscal.scanner.kinematics import HeadKinematics
+    from ulscal.geometry.raycast import MeshRaycaster
+
+    dev = load_device(device)
+    kin = HeadKinematics.from_head_spec(dev.head)
+    T_jb = np.asarray(jig.mount["T_jig_body"] if T_jig_body is None else T_jig_body, dtype=float)
+    scene = MeshRaycaster.from_mesh(jig.mesh().transformed(invert(T_jb)))      # body frame
+    return dev, kin, T_jb, scene
+
+
+def _cross_fan(v, w, delta, C, apex, n_rec):
+    """Camera rays ``v`` (n, 3) turned by ``delta`` (n,) rad toward ``w`` (n, 3) (unit, ⟂ ``v``),
+    from the camera centre ``C`` (3,), ∩ the fan plane through ``apex`` (3,) with normal
+    ``n_rec`` (3,): the points (n, 3), m."""
+    vv = v * np.cos(delta)[:, None] + w * np.sin(delta)[:, None]
+    t = ((apex - C) @ n_rec) / (vv @ n_rec)
+    return C + t[:, None] * vv
+
+
+def _scan_profile(scene, T_body_head, T_head_laser, T_head_cam, d_laser, R_tilt, cos_max, rng,
+                  sigma_theta_rad: float, noise: bool, range_scale: float):
+    """One profile at the head pose ``T_body_head`` (4, 4) (module docstring, 2–4).
+
+    ``d_laser`` (S, 3) are the fan's rays in the laser frame; ``R_tilt`` (3, 3) the error of the
+    reconstruction's fan plane; hits with an incidence cosine below ``cos_max`` give no return.
+    Draws the stripe noise (one normal per kept sample) from ``rng``, only if ``noise`` and
+    ``sigma_theta_rad`` > 0. Returns the kept samples (n of them) under the keys of
+    `simulate_jig_scan`'s lists but ``frame``: reconstructed points ``xyz`` (n, 3), m, true
+    points ``true`` (n, 3), m, object indices ``obj``, σ ``sigma``, m, camera ``range``, m,
+    sample indices ``row`` and incidence angles ``inc``, rad (all (n,)); or None if none is kept.
+    """
+    T_bl = T_body_head @ T_head_laser
+    T_bc = T_body_head @ T_head_cam
+    apex = T_bl[:3, 3]
+    d = apply_directions(T_bl, d_laser)
+    hits = scene.cast(np.broadcast_to(apex, d.shape), d)
+    cos_i = np.einsum("ij,ij->i", -hits.normal, d)
+    ok = hits.hit & (cos_i >= cos_max)
+    if not np.any(ok):
+        return None
+    idx = np.flatnonzero(ok)
+    p = hits.p[idx]
+    C = T_bc[:3, 3]
+    occ = scene.occluded(np.broadcast_to(C, p.shape), p, eps_m=2e-5)
+    idx, p = idx[~occ], p[~occ]
+    if idx.size == 0:
+        return None
+    # reconstruction: camera ray through p, turned across the fan, ∩ the (possibly wrong) plane
+    n_rec = T_bl[:3, :3] @ R_tilt[:, 1]
+    v = p - C
+    rng_m = np.linalg.norm(v, axis=1)
+    v /= rng_m[:, None]
+    x_cam = T_bc[:3, 0]
+    w = x_cam[None, :] - np.einsum("ij,j->i", v, x_cam)[:, None] * v
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    delta = rng.normal(0.0, sigma_theta_rad, idx.size) if noise and sigma_theta_rad > 0 else np.zeros(idx.size)
+    q = _cross_fan(v, w, delta, C, apex, n_rec)
+    h = 1e-6
+    sig = np.linalg.norm(_cross_fan(v, w, delta + h, C, apex, n_rec) - q, axis=1) / h * sigma_theta_rad
+    if range_scale != 1.0:
+        q = C + range_scale * (q - C)
+        sig = sig * range_scale
+    return {"xyz": q, "true": p, "obj": hits.obj[idx], "sigma": sig, "range": np.linalg.norm(q - C, axis=1),
+            "row": idx.astype(float), "inc": np.arccos(np.clip(cos_i[idx], -1.0, 1.0))}
+
+
+def _assemble_scan(out: dict, rng, outlier_fraction: float, T_jb, angles) -> SyntheticScan:
+    """The scan from the profiles' lists in ``out`` (``xyz``, ``true``, ``obj``, ``sigma``,
+    ``range``, ``frame``, ``row``, ``inc``), with ``outlier_fraction`` of the points moved along
+    their ray from the body origin by U(−0.2, 0.2) m (two draws from ``rng``, after the noise)."""
+    if not out["xyz"]:
+        z = np.zeros(0)
+        cloud = {"xyz": np.zeros((0, 3)), "sigma_m": z, "range_m": z, "frame": z.astype(np.int32),
+                 "row_px": z, "incidence_rad": z, "intensity": z}
+        return SyntheticScan(cloud, np.zeros((0, 3)), z.astype(int), T_jb, angles)
+    xyz = np.concatenate(out["xyz"])
+    rng_all = np.concatenate(out["range"])
+    inc = np.concatenate(out["inc"])
+    if outlier_fraction > 0:
+        m = rng.random(xyz.shape[0]) < outlier_fraction
+        u = xyz[m] / np.linalg.norm(xyz[m], axis=1, keepdims=True)
+        xyz[m] = xyz[m] + u * rng.uniform(-0.2, 0.2, (int(m.sum()), 1))
+    cloud = {"xyz": xyz, "sigma_m": np.concatenate(out["sigma"]), "range_m": rng_all,
+             "frame": np.concatenate(out["frame"]).astype(np.int32), "row_px": np.concatenate(out["row"]),
+             "incidence_rad": inc, "intensity": 200.0 * np.cos(inc) / np.maximum(rng_all, 0.1) ** 2}
+    return SyntheticScan(cloud, np.concatenate(out["true"]), np.concatenate(out["obj"]), T_jb, angles)
+
+
 def simulate_jig_scan(jig, *, T_jig_body=None, sector_deg=(-80.0, 76.0), step_deg: float = 0.2,
                       sample_deg: float = 0.104, fan_half_angle_deg: float = 25.0,
                       sigma_theta_rad: float = DEFAULT_SIGMA_THETA_RAD, fan_tilt_deg: float = 0.0,
@@ -116,19 +208,12 @@ def simulate_jig_scan(jig, *, T_jig_body=None, sector_deg=(-80.0, 76.0), step_de
     -------
     SyntheticScan
     """
-    from ulscal.scanner.device import load_device
-    from ulscal.scanner.kinematics import HeadKinematics
-    from ulscal.geometry.raycast import MeshRaycaster
-
     if not step_deg > 0 or not sample_deg > 0:
         raise ValueError(f"step_deg and sample_deg must be > 0; got {step_deg}, {sample_deg}")
     if sigma_theta_rad < 0:
         raise ValueError(f"sigma_theta_rad must be ≥ 0; got {sigma_theta_rad}")
     rng = np.random.default_rng(seed)
-    dev = load_device(device)
-    kin = HeadKinematics.from_head_spec(dev.head)
-    T_jb = np.asarray(jig.mount["T_jig_body"] if T_jig_body is None else T_jig_body, dtype=float)
-    scene = MeshRaycaster.from_mesh(jig.mesh().transformed(invert(T_jb)))      # body frame
+    dev, kin, T_jb, scene = _scan_scene(jig, T_jig_body, device)
     ph_step, ph_samp = (rng.random(2) if random_phase else (0.0, 0.0))
     lo, hi = float(min(sector_deg)), float(max(sector_deg))
     angles = np.arange(lo + ph_step * step_deg, hi + 1e-9, step_deg)
@@ -140,65 +225,11 @@ def simulate_jig_scan(jig, *, T_jig_body=None, sector_deg=(-80.0, 76.0), step_de
 
     out = {k: [] for k in ("xyz", "true", "obj", "sigma", "range", "frame", "row", "inc")}
     for k, th in enumerate(angles):
-        T_body_head = kin.T_body_head(th)
-        T_bl = T_body_head @ T_head_laser
-        T_bc = T_body_head @ T_head_cam
-        apex = T_bl[:3, 3]
-        d = apply_directions(T_bl, d_laser)
-        hits = scene.cast(np.broadcast_to(apex, d.shape), d)
-        cos_i = np.einsum("ij,ij->i", -hits.normal, d)
-        ok = hits.hit & (cos_i >= cos_max)
-        if not np.any(ok):
+        prof = _scan_profile(scene, kin.T_body_head(th), T_head_laser, T_head_cam, d_laser, R_tilt, cos_max, rng,
+                             sigma_theta_rad, noise, range_scale)
+        if prof is None:
             continue
-        idx = np.flatnonzero(ok)
-        p = hits.p[idx]
-        C = T_bc[:3, 3]
-        occ = scene.occluded(np.broadcast_to(C, p.shape), p, eps_m=2e-5)
-        idx, p = idx[~occ], p[~occ]
-        if idx.size == 0:
-            continue
-        # reconstruction: camera ray through p, turned across the fan, ∩ the (possibly wrong) plane
-        n_rec = T_bl[:3, :3] @ R_tilt[:, 1]
-        v = p - C
-        rng_m = np.linalg.norm(v, axis=1)
-        v /= rng_m[:, None]
-        x_cam = T_bc[:3, 0]
-        w = x_cam[None, :] - np.einsum("ij,j->i", v, x_cam)[:, None] * v
-        w /= np.linalg.norm(w, axis=1, keepdims=True)
-        delta = rng.normal(0.0, sigma_theta_rad, idx.size) if noise and sigma_theta_rad > 0 else np.zeros(idx.size)
-
-        def cross_fan(dl):
-            vv = v * np.cos(dl)[:, None] + w * np.sin(dl)[:, None]
-            t = ((apex - C) @ n_rec) / (vv @ n_rec)
-            return C + t[:, None] * vv
-
-        q = cross_fan(delta)
-        h = 1e-6
-        sig = np.linalg.norm(cross_fan(delta + h) - q, axis=1) / h * sigma_theta_rad
-        if range_scale != 1.0:
-            q = C + range_scale * (q - C)
-            sig = sig * range_scale
-        out["xyz"].append(q)
-        out["true"].append(p)
-        out["obj"].append(hits.obj[idx])
-        out["sigma"].append(sig)
-        out["range"].append(np.linalg.norm(q - C, axis=1))
-        out["frame"].append(np.full(idx.size, k))
-        out["row"].append(idx.astype(float))
-        out["inc"].append(np.arccos(np.clip(cos_i[idx], -1.0, 1.0)))
-    if not out["xyz"]:
-        z = np.zeros(0)
-        cloud = {"xyz": np.zeros((0, 3)), "sigma_m": z, "range_m": z, "frame": z.astype(np.int32),
-                 "row_px": z, "incidence_rad": z, "intensity": z}
-        return SyntheticScan(cloud, np.zeros((0, 3)), z.astype(int), T_jb, angles)
-    xyz = np.concatenate(out["xyz"])
-    rng_all = np.concatenate(out["range"])
-    inc = np.concatenate(out["inc"])
-    if outlier_fraction > 0:
-        m = rng.random(xyz.shape[0]) < outlier_fraction
-        u = xyz[m] / np.linalg.norm(xyz[m], axis=1, keepdims=True)
-        xyz[m] = xyz[m] + u * rng.uniform(-0.2, 0.2, (int(m.sum()), 1))
-    cloud = {"xyz": xyz, "sigma_m": np.concatenate(out["sigma"]), "range_m": rng_all,
-             "frame": np.concatenate(out["frame"]).astype(np.int32), "row_px": np.concatenate(out["row"]),
-             "incidence_rad": inc, "intensity": 200.0 * np.cos(inc) / np.maximum(rng_all, 0.1) ** 2}
-    return SyntheticScan(cloud, np.concatenate(out["true"]), np.concatenate(out["obj"]), T_jb, angles)
+        prof["frame"] = np.full(prof["row"].size, k)
+        for key, val in prof.items():
+            out[key].append(val)
+    return _assemble_scan(out, rng, outlier_fraction, T_jb, angles)
