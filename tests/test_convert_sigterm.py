@@ -22,14 +22,9 @@ import time
 import numpy as np
 import pytest
 
-from ulscal.calib.calfile import write_calibration
-from ulscal.capture.rawfile import CaptureHeader, RawCaptureWriter, ScanPlan
+from _captures import write_wall_capture
 from ulscal.io.cloud_meta import cloud_meta_path
 from ulscal.io.clouds import read_cloud
-from ulscal.optics.water import Water
-from ulscal.scanner.device import load_device
-from ulscal.sim.scene import Scene
-from ulscal.sim.synthetic import ground_truth_profiles, true_calibration
 
 RUNS = 50
 
@@ -62,20 +57,8 @@ RUNNER = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cap")
-    dev = load_device("uls100")
-    cal = write_calibration(d / "cal.json", true_calibration(dev))
-    steps = list(range(-600, 601, 50))
-    recs, _, _ = ground_truth_profiles(dev, Scene.wall(1.1, yaw_deg=20.0, size_m=8.0), steps, [1] * len(steps),
-                                       water=Water(12.0, 30.0))
-    hdr = CaptureHeader(dev.serial_number, dev.name, cal.checksum, 12.0, 30.0,
-                        ScanPlan(-10.8, 10.8, 0.9, len(recs)), rows_per_profile=dev.camera.height_px)
-    path = d / "cap.ulsraw"
-    with RawCaptureWriter.create(path, hdr) as w:
-        for r in recs:
-            w.append(r)
-        w.finish()
-    return {"dir": d, "cal": d / "cal.json", "path": path}
+    return write_wall_capture(tmp_path_factory.mktemp("cap"), range(-600, 601, 50), yaw_deg=20.0,
+                              plan_deg=(-10.8, 10.8, 0.9))
 
 
 def _digest(path) -> str:

@@ -10,17 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from ulscal.calib.calfile import write_calibration
-from ulscal.capture.rawfile import CaptureHeader, RawCaptureWriter, ScanPlan
-from ulscal.sim.synthetic import ground_truth_profiles, true_calibration
+from _captures import write_wall_capture
 from ulscal.io.cloud_meta import cloud_meta_path
 from ulscal.cli.main import main
 from ulscal.io import clouds
 from ulscal.io.clouds import read_cloud, write_cloud
 from ulscal.io.files import OverwritesInputError, refuse_overwriting_inputs
-from ulscal.optics.water import Water
-from ulscal.scanner.device import load_device
-from ulscal.sim.scene import Scene
 
 
 def digest(path) -> str:
@@ -29,19 +24,7 @@ def digest(path) -> str:
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cap")
-    dev = load_device("uls100")
-    cal = write_calibration(d / "cal.json", true_calibration(dev))
-    recs, _, _ = ground_truth_profiles(dev, Scene.wall(1.1, yaw_deg=25.0, size_m=8.0), [-450, 0, 450], [1, 1, 1],
-                                       water=Water(12.0, 30.0))
-    hdr = CaptureHeader(dev.serial_number, dev.name, cal.checksum, 12.0, 30.0, ScanPlan(-8.1, 8.1, 8.1, len(recs)),
-                        rows_per_profile=dev.camera.height_px)
-    path = d / "cap.ulsraw"
-    with RawCaptureWriter.create(path, hdr) as w:
-        for r in recs:
-            w.append(r)
-        w.finish()
-    return {"dir": d, "cal": d / "cal.json", "path": path}
+    return write_wall_capture(tmp_path_factory.mktemp("cap"), [-450, 0, 450], yaw_deg=25.0, plan_deg=(-8.1, 8.1, 8.1))
 
 
 def test_convert_refuses_to_overwrite_its_input(capture, tmp_path, capsys):
