@@ -260,6 +260,9 @@ def test_ros_camera_info_yaml(cal, tmp_path):
     np.testing.assert_array_equal(P[:, :3], K)
     np.testing.assert_array_equal(P[:, 3], 0.0)
     assert all(isinstance(v, float) for v in y["distortion_coefficients"]["data"])   # "1e-05" would be a string
+    # a name of digits stays a string (unquoted, YAML 1.1 reads 0123 as the octal number 83)
+    q = export_ros_camera_info(tmp_path / "digits.yaml", w, camera_name="0123")
+    assert 'camera_name: "0123"' in q.read_text() and _tiny_yaml(q.read_text())["camera_name"] == "0123"
 
 
 def test_yaml_float_always_reads_as_float():

@@ -748,7 +748,7 @@ def export_ros_camera_info(path, cal, *, camera_name: str | None = None) -> Path
     P[:, :3] = K
     text = (f"image_width: {cam.width_px}\n"
             f"image_height: {cam.height_px}\n"
-            f"camera_name: {name}\n"
+            f"camera_name: \"{name}\"\n"                 # quoted: a serial 0123 is a string, not 83 (YAML 1.1 octal)
             + _yaml_matrix("camera_matrix", 3, 3, K)
             + f"distortion_model: {model}\n"
             + _yaml_matrix("distortion_coefficients", 1, dist.size, dist)
