@@ -120,3 +120,29 @@ def test_errors_exit_2_with_a_message(cloud, tmp_path, capsys):
     assert "schema" in capsys.readouterr().err
     assert main(["report", str(small), "--jig", "no_such_jig", "--out", out]) == 2
     assert "no jig model" in capsys.readouterr().err
+
+
+def test_the_deviation_cloud_reads_in_open3d_with_its_scalar_field(cloud, tmp_path, capsys):
+    # what CloudCompare opens: the registered points in the jig frame with deviation_m per point,
+    # read here by an independent reader (Open3D's tensor API) and checked against report.json
+    import numpy as np
+    import open3d as o3d
+
+    jig = _jig_file(tmp_path, "lab_limits", lengths=3.0, F=15.0)
+    out = tmp_path / "rep"
+    assert main(["report", str(cloud), "--jig", str(jig), "--out", str(out)]) == 0
+    assert "deviation cloud" in capsys.readouterr().out
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["deviation_cloud"]["file"] == "deviation.ply" and doc["deviation_cloud"]["frame"] == "jig"
+    pc = o3d.t.io.read_point_cloud(str(out / "deviation.ply"))
+    dev = pc.point["deviation_m"].numpy().ravel()
+    ok = pc.point["within_trust"].numpy().ravel().astype(bool)
+    p = pc.point["positions"].numpy()
+    assert p.shape == (doc["header"]["cloud"]["n_points"], 3) and dev.shape == (p.shape[0],)
+    s = doc["deviation"]["summary"]
+    assert ok.sum() == s["n_total"] - s["n_beyond_trust"]
+    assert np.sqrt(np.mean(dev[ok] ** 2)) * 1e3 == pytest.approx(s["rms_mm"], rel=1e-6)
+    assert np.all(np.abs(dev[ok]) <= doc["deviation"]["trust_mm"] * 1e-3)
+    T = np.asarray(doc["registration"]["T_jig_body"])
+    body = np.asarray(_scan().cloud["xyz"])
+    np.testing.assert_allclose(p, body @ T[:3, :3].T + T[:3, 3], atol=1e-9)       # the points, in the jig frame

@@ -62,7 +62,8 @@ def run_report_cmd(args) -> int:
         print(json.dumps(doc, indent=2))
     else:
         print(summary_table(doc))
-        print(f"wrote {doc['paths']['html']} and {doc['paths']['json']}")
+        print(f"wrote {doc['paths']['html']} and {doc['paths']['json']}; deviation cloud (jig frame, scalar field "
+              f"deviation_m, for CloudCompare) {doc['paths']['deviation_cloud']}")
     return 0 if doc["verdict"] == "PASS" else 1
 
 

@@ -351,19 +351,41 @@ points farther than {_num(dv['trust_mm'], 1)} mm from the model are left out.</p
 REPORT_FILES = ("report.json", "report.html", "*.png")
 
 
-def write_report(out_dir, doc, figs) -> dict:
-    """Write ``report.json``, ``report.html`` and the PNGs into ``out_dir`` (created); returns paths."""
+#: The deviation cloud of a report: the registered points in the jig frame with their signed
+#: deviation from the model — a PLY that CloudCompare opens with ``deviation_m`` as a scalar field.
+DEVIATION_CLOUD = "deviation.ply"
+
+
+def deviation_cloud(arrays) -> dict:
+    """The cloud of `DEVIATION_CLOUD` from `build_report`'s arrays: ``xyz`` (N, 3) the points in the
+    jig frame (m), ``deviation_m`` (N,) signed distance to the model (m, + outside), ``object_index``
+    (N,) the jig object of the nearest surface, ``within_trust`` (N,) 1 where the point counted."""
+    dev = arrays["dev"]
+    return {"xyz": np.asarray(arrays["p_jig"], dtype=np.float64), "deviation_m": np.asarray(dev.signed_m),
+            "object_index": np.asarray(dev.object_index, dtype=np.int32),
+            "within_trust": np.asarray(dev.valid, dtype=np.uint8)}
+
+
+def write_report(out_dir, doc, figs, deviation=None) -> dict:
+    """Write ``report.json``, ``report.html``, the PNGs and, given ``deviation`` (`deviation_cloud`),
+    the deviation cloud into ``out_dir`` (created); returns paths."""
+    from ulscal.io.clouds import write_cloud
     from ulscal.io.files import atomic_write_bytes, atomic_write_text, to_plain
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for name, png, _ in figs:
         atomic_write_bytes(out / name, png)
+    if deviation is not None:
+        write_cloud(out / DEVIATION_CLOUD, deviation)
+        doc["deviation_cloud"] = {"file": DEVIATION_CLOUD, "frame": "jig", "scalar_fields": ["deviation_m",
+                                  "object_index", "within_trust"]}
     doc["figures"] = [name for name, _, _ in figs]
     plain = to_plain(doc, nonfinite="null")
     atomic_write_text(out / "report.json", json.dumps(plain, indent=2, allow_nan=False) + "\n")
     atomic_write_text(out / "report.html", _html(plain, figs))
-    paths = {"json": out / "report.json", "html": out / "report.html", "figures": [out / n for n, _, _ in figs]}
+    paths = {"json": out / "report.json", "html": out / "report.html", "figures": [out / n for n, _, _ in figs],
+             "deviation_cloud": None if deviation is None else out / DEVIATION_CLOUD}
     for f in [paths["json"], paths["html"], *paths["figures"]]:
         f.chmod(0o644)                 # the atomic writer's temp files are private; a report is not
     return paths
@@ -430,7 +452,8 @@ def run_report(cloud_path, jig, out_dir, meta=None, *, coarse: str = "auto", see
     if progress:
         progress("writing the report")
     figs = _figures(doc, arrays)
-    paths = write_report(out_dir, doc, figs)
+    paths = write_report(out_dir, doc, figs, deviation=deviation_cloud(arrays))
     doc = json.loads(Path(paths["json"]).read_text(encoding="utf-8"))
-    doc["paths"] = {"json": str(paths["json"]), "html": str(paths["html"]), "figures": [str(p) for p in paths["figures"]]}
+    doc["paths"] = {"json": str(paths["json"]), "html": str(paths["html"]), "figures": [str(p) for p in paths["figures"]],
+                    "deviation_cloud": str(paths["deviation_cloud"])}
     return doc
