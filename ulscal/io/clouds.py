@@ -353,30 +353,37 @@ def _write_e57(path, cloud, T_world_body):
         data["intensity"] = np.asarray(cloud["intensity"], dtype=np.float64)
     T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=np.float64)
     q = quat_from_R(T[:3, :3])                       # (x, y, z, w)
-    e = pye57.E57(str(path), mode="w")
-    try:
-        e.write_scan_raw(data, name="ulscal scan", rotation=np.array([q[3], q[0], q[1], q[2]]), translation=T[:3, 3])
-    finally:
-        e.close()
+    from ulscal.io.files import signals_held
+
+    with signals_held():                             # a KeyboardInterrupt inside pye57 crashes its close
+        e = pye57.E57(str(path), mode="w")
+        try:
+            e.write_scan_raw(data, name="ulscal scan", rotation=np.array([q[3], q[0], q[1], q[2]]),
+                             translation=T[:3, 3])
+        finally:
+            e.close()
 
 
 def _read_e57(path):
     import pye57
 
-    e = pye57.E57(str(path))
-    try:
-        raw = e.read_scan_raw(0)
-        header = e.get_header(0)
-        out = {"xyz": np.column_stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]]).astype(np.float64)}
-        if "intensity" in raw:
-            out["intensity"] = np.asarray(raw["intensity"], dtype=np.float64)
-        from ulscal.geometry.transforms import transform_from_quat
+    from ulscal.geometry.transforms import transform_from_quat
+    from ulscal.io.files import signals_held
 
-        w, x, y, z = header.rotation
-        out["_T_world_body"] = transform_from_quat([x, y, z, w], header.translation)
-        return out
-    finally:
-        e.close()
+    with signals_held():                             # as in _write_e57
+        e = pye57.E57(str(path))
+        try:
+            raw = e.read_scan_raw(0)
+            header = e.get_header(0)
+            w, x, y, z = header.rotation
+            translation = np.asarray(header.translation, dtype=np.float64)
+        finally:
+            e.close()
+    out = {"xyz": np.column_stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]]).astype(np.float64)}
+    if "intensity" in raw:
+        out["intensity"] = np.asarray(raw["intensity"], dtype=np.float64)
+    out["_T_world_body"] = transform_from_quat([x, y, z, w], translation)
+    return out
 
 
 # ----------------------------------------------------------------------------- LAS

@@ -73,6 +73,18 @@ def _release_signals(old) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM wait (pending) while the block runs and arrive when it ends: for code in
+    a C library that a Python exception between two of its calls would leave half-done (pye57's
+    E57 writer then crashes the process in its close instead of letting the cleanup run)."""
+    old = _hold_signals()
+    try:
+        yield
+    finally:
+        _release_signals(old)
+
+
 def _default_mode() -> int:
     """The mode a plain ``open(path, "w")`` would give a new file: 0o666 less the umask (a temp
     file is created 0o600, which must not become the artefact's mode)."""
