@@ -423,17 +423,26 @@ def _edge_posterior(p, d, sig, frame, m, g, e0, plane_f, plane_p, half_len_m, pl
     cap = _TRUNC ** 2
 
     def cost(grid):
-        """J (G,) and the wall/hit arrays at the grid of edge offsets."""
-        tW = (grid[:, None] - pu[None, :]) / md_safe[None, :]
-        hP = aP[None, :] + tW * bP[None, :]
-        hF = aF[None, :] + tW * bF[None, :]
-        wall_ok = lit[None, :] & (hP >= 0) & (hF <= 0)
-        face_ok = uF[None, :] <= grid[:, None]
-        plate_ok = uP[None, :] >= grid[:, None]
-        t_hit = np.where(face_ok, tF[None, :], np.inf)
-        t_hit = np.minimum(t_hit, np.where(wall_ok, tW, np.inf))
-        t_hit = np.minimum(t_hit, np.where(plate_ok, tP[None, :], np.inf))
-        z2 = np.minimum((t_hit / sig[None, :]) ** 2, cap)      # (inf → cap)
+        """J (G,) and the wall/hit arrays at the grid of edge offsets. (G, n) work in place: the
+        values are those of the plain expressions (the hit is the nearest of the face, wall and
+        plate candidates that exist; z² capped at ``cap``), with fewer temporaries."""
+        tW = np.subtract(grid[:, None], pu[None, :])
+        tW /= md_safe[None, :]
+        h = np.multiply(tW, bP[None, :])
+        h += aP[None, :]                                        # the plate-plane height of the wall hit
+        wall_ok = np.greater_equal(h, 0.0)
+        wall_ok &= lit[None, :]
+        np.multiply(tW, bF[None, :], out=h)
+        h += aF[None, :]                                        # the face-plane height
+        wall_ok &= h <= 0.0
+        t_hit = np.where(wall_ok, tW, np.inf)
+        cand = np.less_equal(uF[None, :], grid[:, None])        # the face is hit
+        np.minimum(t_hit, np.where(cand, tF[None, :], np.inf), out=t_hit)
+        np.greater_equal(uP[None, :], grid[:, None], out=cand)  # the plate is hit
+        np.minimum(t_hit, np.where(cand, tP[None, :], np.inf), out=t_hit)
+        z2 = np.divide(t_hit, sig[None, :], out=h)
+        np.square(z2, out=z2)
+        np.minimum(z2, cap, out=z2)                             # (inf → cap)
         J = z2.sum(axis=1)
         if bounds.size:
             J = J + cap * (grid[:, None] >= bounds[None, :]).sum(axis=1)
