@@ -10,7 +10,7 @@ import math
 import re
 import sys
 
-from ulscal.cli.scan_cmd import (ADDRESS, BAUD, _add_sim_options, _bauds, _check_scene, _n_workers)
+from ulscal.cli.scan_cmd import _add_sim_options, add_link_options, start_sim_emulator
 from ulscal.cli.validate import Number, PathArg
 from ulscal.errors import UlscalError
 
@@ -40,12 +40,7 @@ class DeviceCommandError(UlscalError, ValueError):
 
 # ------------------------------------------------------------------------------- parser
 def _add_link_options(p) -> None:
-    p.add_argument("--port", required=True, type=PathArg("port"), help="serial device, pyserial URL, or `sim`")
-    p.add_argument("--baud", type=BAUD, default=115200, help="line rate, bit/s (default: %(default)s)")
-    p.add_argument("--address", type=ADDRESS, default=1, help="device address 1..247 (default: %(default)s)")
-    p.add_argument("--rs485", action="store_true", help="kernel RS-485 mode (the driver switches the transmitter)")
-    p.add_argument("--timeout-s", type=Number(float, 0.0, 3600.0, lo_open=True), default=None,
-                   help="fixed reply timeout per attempt, s (default: from the protocol's timing rules)")
+    add_link_options(p)
     _add_sim_options(p)
 
 
@@ -135,7 +130,7 @@ class _Device:
         port = a.port
         try:
             if port == "sim":
-                self.em = _start_emulator(a)
+                self.em = start_sim_emulator(a)
                 port = self.em.port
             self.client = ScannerClient(port, baud=a.baud, address=a.address, rs485=a.rs485, timeout_s=a.timeout_s)
             self.info = self.client.connect()
@@ -163,20 +158,6 @@ def _check_sim_faults(specs) -> None:
         if not any(part.strip() for part in str(spec).split(",")):
             raise BadArgumentError(f"--sim-fault {spec!r}: no fault in it (see `ulscal sim-device --help`)")
     parse_fault_specs(specs)
-
-
-def _start_emulator(a):
-    """The firmware emulator of ``--port sim`` on a pty, started (the options of `ulscal scan`)."""
-    from ulscal.sim.serve import build_emulator
-
-    _check_scene(a.sim_scene, a.sim_source)
-    em = build_emulator(device=a.sim_device, scene=a.sim_scene, source=a.sim_source, seed=a.sim_seed,
-                        temperature_c=10.0, salinity_psu=35.0, water_type=a.sim_water_type,
-                        baud=a.baud if a.baud in _bauds() else 115200, held=a.sim_held,
-                        motion_steps_per_s=a.sim_motion, faults=a.sim_fault,
-                        render_workers=_n_workers(a.sim_render_workers))
-    em.start()
-    return em
 
 
 def _flags(flags) -> list:

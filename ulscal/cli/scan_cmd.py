@@ -75,6 +75,32 @@ BAUD = Number(int, 50, 20_000_000)
 ADDRESS = Number(int, 1, 247)
 
 
+def add_link_options(p) -> None:
+    """The link to the scanner, as ``scan`` and ``device`` take it: ``--port`` (device, URL or
+    ``sim``), ``--baud``, ``--address``, ``--rs485``, ``--timeout-s``."""
+    p.add_argument("--port", required=True, type=PathArg("port"), help="serial device, pyserial URL, or `sim`")
+    p.add_argument("--baud", type=BAUD, default=115200, help="line rate, bit/s (default: %(default)s)")
+    p.add_argument("--address", type=ADDRESS, default=1, help="device address 1..247 (default: %(default)s)")
+    p.add_argument("--rs485", action="store_true", help="kernel RS-485 mode (the driver switches the transmitter)")
+    p.add_argument("--timeout-s", type=Number(float, 0.0, 3600.0, lo_open=True), default=None,
+                   help="fixed reply timeout per attempt, s (default: from the protocol's timing rules)")
+
+
+def start_sim_emulator(args, *, temperature_c: float = 10.0, salinity_psu: float = 35.0):
+    """The firmware emulator of ``--port sim`` (the ``--sim-*`` options of `_add_sim_options`),
+    started on a pty; its ``port`` is what the client opens."""
+    from ulscal.sim.serve import build_emulator
+
+    _check_scene(args.sim_scene, args.sim_source)
+    em = build_emulator(device=args.sim_device, scene=args.sim_scene, source=args.sim_source, seed=args.sim_seed,
+                        temperature_c=temperature_c, salinity_psu=salinity_psu, water_type=args.sim_water_type,
+                        baud=args.baud if args.baud in _bauds() else 115200, held=args.sim_held,
+                        motion_steps_per_s=args.sim_motion, faults=args.sim_fault,
+                        render_workers=_n_workers(args.sim_render_workers))
+    em.start()
+    return em
+
+
 def add_scan_parser(sub) -> None:
     """Register ``ulscal scan``."""
     import argparse
@@ -83,7 +109,7 @@ def add_scan_parser(sub) -> None:
                        description=SCAN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     if hasattr(p, "_negative_number_matcher"):
         p._negative_number_matcher = _NEG_ARG         # lets `--sector -85:85` through as a value
-    p.add_argument("--port", required=True, type=PathArg("port"), help="serial device, pyserial URL, or `sim`")
+    add_link_options(p)
     p.add_argument("--cal", "--calibration", dest="calibration", required=True, metavar="FILE",
                    type=PathArg("in-file", "calibration file", json=True),
                    help="calibration file of the scanner (JSON); --calibration is the same option")
@@ -96,11 +122,6 @@ def add_scan_parser(sub) -> None:
     p.add_argument("--salinity-psu", type=NONNEG, default=35.0, help="water salinity, PSU (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE", type=PathArg("out-file"),
                    help="raw capture to write or resume (.ulsraw)")
-    p.add_argument("--baud", type=BAUD, default=115200, help="line rate, bit/s (default: %(default)s)")
-    p.add_argument("--address", type=ADDRESS, default=1, help="device address 1..247 (default: %(default)s)")
-    p.add_argument("--rs485", action="store_true", help="kernel RS-485 mode (the driver switches the transmitter)")
-    p.add_argument("--timeout-s", type=Number(float, 0.0, 3600.0, lo_open=True), default=None,
-                   help="fixed reply timeout per attempt, s (default: from the protocol's timing rules)")
     p.add_argument("--fsync", choices=("every", "interval", "never"), default="interval",
                    help="capture durability: fsync every record, every 64 records / 1 s, or at close "
                         "(default: %(default)s)")
@@ -226,15 +247,7 @@ def run_scan_cmd(args) -> int:
     em = None
     port = args.port
     if port == "sim":
-        from ulscal.sim.serve import build_emulator
-
-        _check_scene(args.sim_scene, args.sim_source)
-        em = build_emulator(device=args.sim_device, scene=args.sim_scene, source=args.sim_source,
-                            seed=args.sim_seed, temperature_c=args.water_temp_c, salinity_psu=args.salinity_psu,
-                            water_type=args.sim_water_type, baud=args.baud if args.baud in _bauds() else 115200,
-                            held=args.sim_held, motion_steps_per_s=args.sim_motion, faults=args.sim_fault,
-                            render_workers=_n_workers(args.sim_render_workers))
-        em.start()
+        em = start_sim_emulator(args, temperature_c=args.water_temp_c, salinity_psu=args.salinity_psu)
         port = em.port
         print(f"ulscal scan: the emulator serves {em.source.device_name} ({em.serial_number}) on {port} "
               f"({em.source.description})", file=sys.stderr, flush=True)
