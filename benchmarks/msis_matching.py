@@ -12,8 +12,9 @@ scale were chosen on seeds 100–101, not used here).
    apart, drawn evenly) — translation and rotation error (median, 95th percentile), run time,
    for the acoustic likelihood field, a sum-of-Gaussians field and NDT (the same search and
    optimiser on fields inferred from the range scan ``S_i``), ICP point-to-point and
-   point-to-line (``S_j`` on ``S_i``), and the dead reckoning alone; NEES of the acoustic
-   covariance (reported, the raw Hessian, the cluster sandwich).
+   point-to-line (``S_j`` on ``S_i``), and the dead reckoning alone; the acoustic field, NDT and
+   ICP point-to-line also matched both ways (j onto i and i onto j, fused: `fuse_both_ways`); NEES
+   of the acoustic covariance (reported, the raw Hessian, the cluster sandwich, both ways).
 2. ``basin``: success (within 0.25 m and 2° of the truth) from priors off by 0.25 m/2.5° …
    1 m/10° (random directions), 50 gap-1 pairs, each method; the acoustic field also without the
    coarse-to-fine search (local optimisation only); and the rate of the *same answer* as from the
@@ -56,6 +57,9 @@ from ulscal.sim.msis import Trajectory, msis_preset, simulate_msis
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "msis_miniking" / \
     "full_sonar_scan_2015-05-26-11-38-04.bag"
 METHODS = ("acoustic", "sog", "ndt", "icp_point", "icp_line")
+#: Matched both ways (j onto i and i onto j, fused: `fuse_both_ways`) as well: the acoustic field and,
+#: like for like, the two best baselines.
+BOTH_WAYS = ("acoustic", "ndt", "icp_line")
 GAPS = (1, 2, 4)
 SUCCESS_M, SUCCESS_DEG = 0.25, 2.0
 SAME_M, SAME_DEG = 0.05, 0.5
@@ -112,8 +116,8 @@ def ate(x, x_true) -> dict:
 
 
 def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
-    table = {m: [] for m in (*METHODS, "dead_reckoning")}
-    nees = {"reported": [], "hessian_unscaled": [], "sandwich": []}
+    table = {m: [] for m in (*METHODS, *(f"{b}_both_ways" for b in BOTH_WAYS), "dead_reckoning")}
+    nees = {"reported": [], "hessian_unscaled": [], "sandwich": [], "both_ways": []}
     basin = {}
     missions = []
     rng = np.random.default_rng(1234)
@@ -122,10 +126,11 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
         r, h, x_true = transect_mission(seed)
         log(f"mission {seed}: {len(h)} revolutions simulated in {time.perf_counter() - t0:.1f} s")
         pairs = multi_gap_pairs(len(h), GAPS)
-        chain = {m: [] for m in ("acoustic", "icp_line", "ndt")}
+        chain = {m: [] for m in ("acoustic", "icp_line", "ndt", "acoustic_both_ways")}
         for n, (i, j) in enumerate(pairs):
             for method in chain:
-                chain[method].append(match_pair(h, i, j, method=method))
+                base, both = method.removesuffix("_both_ways"), method.endswith("_both_ways")
+                chain[method].append(match_pair(h, i, j, method=base, both_ways=both))
             if n % 25 == 0:
                 log(f"  pair {n}/{len(pairs)}")
         # the table: pairs drawn evenly from the chaining set
@@ -144,6 +149,13 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
                     ms = match_pair(h, i, j, params=MatchParams(covariance="sandwich", covariance_scale=1.0))
                     es = err(ms.x_ij, xt)
                     nees["sandwich"].append(float(es @ np.linalg.solve(ms.cov, es)))
+            for b in BOTH_WAYS:
+                key = f"{b}_both_ways"
+                m = chain[key][k] if key in chain else match_pair(h, i, j, method=b, both_ways=True)
+                e = err(m.x_ij, xt)
+                table[key].append((math.hypot(e[0], e[1]), abs(math.degrees(e[2])), m.run_time_s))
+                if b == "acoustic":
+                    nees["both_ways"].append(float(e @ np.linalg.solve(m.cov, e)))
             x0, _ = h.prior(i, j)
             e = err(x0, xt)
             table["dead_reckoning"].append((math.hypot(e[0], e[1]), abs(math.degrees(e[2])), 0.0))
@@ -153,20 +165,23 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
             i, j = pairs[k]
             xt = truth(x_true, i, j)
             own = {}                         # each method's answer from the dead-reckoning prior
-            for method in (*METHODS, "acoustic_local"):
+            basin_methods = (*METHODS, "acoustic_local", *(f"{b}_both_ways" for b in BOTH_WAYS))
+            for method in basin_methods:
                 if method == "acoustic_local":
                     own[method] = match_field(h.field(i), h.scan(j), h.prior(i, j)[0], params=MatchParams(search="local"))
                 else:
-                    own[method] = match_pair(h, i, j, method=method)
+                    own[method] = match_pair(h, i, j, method=method.removesuffix("_both_ways"),
+                                             both_ways=method.endswith("_both_ways"))
             for lv in levels:
                 a = rng.uniform(0, 2 * math.pi)
                 off = np.array([lv * math.cos(a), lv * math.sin(a), math.radians(10.0 * lv) * rng.choice([-1, 1])])
                 x0 = xt + off
-                for method in (*METHODS, "acoustic_local"):
+                for method in basin_methods:
                     if method == "acoustic_local":
                         m = match_field(h.field(i), h.scan(j), x0, params=MatchParams(search="local"))
                     else:
-                        m = match_pair(h, i, j, method=method, x_prior=x0, prior_cov=np.zeros((3, 3)))
+                        m = match_pair(h, i, j, method=method.removesuffix("_both_ways"), x_prior=x0,
+                                       prior_cov=np.zeros((3, 3)), both_ways=method.endswith("_both_ways"))
                     e = err(m.x_ij, xt)
                     ok = math.hypot(e[0], e[1]) < SUCCESS_M and abs(math.degrees(e[2])) < SUCCESS_DEG
                     d = err(m.x_ij, own[method].x_ij)
@@ -181,7 +196,8 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
             res[method] = {**ate(x_nodes, x_true), "matches_kept": int(g.n_matches_kept),
                            "graph_time_s": time.perf_counter() - t1}
         for key in ("ate_rms_raw_m", "ate_rms_aligned_m", "final_error_m"):
-            res["acoustic"][f"{key}_dead_reckoning_over_this"] = res["dead_reckoning"][key] / max(res["acoustic"][key], 1e-9)
+            for who in ("acoustic", "acoustic_both_ways"):
+                res[who][f"{key}_dead_reckoning_over_this"] = res["dead_reckoning"][key] / max(res[who][key], 1e-9)
         missions.append(res)
         log(f"mission {seed} done in {time.perf_counter() - t0:.1f} s: ATE raw DR {res['dead_reckoning']['ate_rms_raw_m']:.3f}"
             f" → {res['acoustic']['ate_rms_raw_m']:.3f} m, aligned {res['dead_reckoning']['ate_rms_aligned_m']:.3f} → "
@@ -199,9 +215,11 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
     keys = ("ate_rms_raw_m", "ate_rms_aligned_m", "final_error_m")
     mission_doc = {"missions": missions,
                    "mean": {who: {k: float(np.mean([m[who][k] for m in missions])) for k in keys}
-                            for who in ("dead_reckoning", "acoustic", "icp_line", "ndt")}}
+                            for who in ("dead_reckoning", "acoustic", "icp_line", "ndt", "acoustic_both_ways")}}
     mission_doc["mean_ratio_dead_reckoning_over_acoustic"] = {
         k: mission_doc["mean"]["dead_reckoning"][k] / mission_doc["mean"]["acoustic"][k] for k in keys}
+    mission_doc["mean_ratio_dead_reckoning_over_acoustic_both_ways"] = {
+        k: mission_doc["mean"]["dead_reckoning"][k] / mission_doc["mean"]["acoustic_both_ways"][k] for k in keys}
     return pairs_doc, basin_doc, mission_doc
 
 
@@ -259,11 +277,14 @@ def run_real() -> dict:
     beams = open_recording(REAL)
     h = Histories(beams, static_track(beams.time_s[0], beams.time_s[-1]))
     m = match_pair(h, 0, 1)
+    mb = match_pair(h, 0, 1, both_ways=True)
     sd = np.sqrt(np.diag(m.cov))
     return {"recording": REAL.name, "revolutions": len(h), "pair": [0, 1],
             "displacement": {"x_m": float(m.x_ij[0]), "y_m": float(m.x_ij[1]), "theta_deg": float(math.degrees(m.x_ij[2]))},
             "sigma": {"x_m": float(sd[0]), "y_m": float(sd[1]), "theta_deg": float(math.degrees(sd[2]))},
-            "within_0.2m_1deg": bool(math.hypot(m.x_ij[0], m.x_ij[1]) < 0.2 and abs(math.degrees(m.x_ij[2])) < 1.0)}
+            "within_0.2m_1deg": bool(math.hypot(m.x_ij[0], m.x_ij[1]) < 0.2 and abs(math.degrees(m.x_ij[2])) < 1.0),
+            "both_ways": {"x_m": float(mb.x_ij[0]), "y_m": float(mb.x_ij[1]),
+                          "theta_deg": float(math.degrees(mb.x_ij[2]))}}
 
 
 def main(argv=None) -> dict:

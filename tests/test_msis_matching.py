@@ -23,8 +23,8 @@ from ulscal.msis.dead_reckoning import (EkfNoise, NavError, dead_reckoning_from_
                                         write_dvl_csv)
 from ulscal.msis.likelihood import (FieldParams, Histories, LikelihoodError, LikelihoodField, acoustic_field,
                                     range_scan)
-from ulscal.msis.matching import (MatchError, MclParams, PoseGraph, correct_trajectory, icp, match_field, match_pair,
-                                  monte_carlo_localisation, mosaic, score)
+from ulscal.msis.matching import (Match, MatchError, MclParams, PoseGraph, correct_trajectory, fuse_both_ways, icp,
+                                  match_field, match_pair, monte_carlo_localisation, mosaic, score)
 from ulscal.msis.poses import PoseCoverageError
 from ulscal.sim.msis import Trajectory, simulate_msis
 
@@ -197,6 +197,74 @@ def test_known_displacement_in_the_moving_pool_and_covariance_consistency_over_s
     assert 1.5 < nees.mean() < 10.0 and 1.0 < np.median(nees) < 6.0, (nees.mean(), np.median(nees))
 
 
+def _match(x, cov, i=0, j=1):
+    return Match(i=i, j=j, method="acoustic", x_ij=np.asarray(x, float), cov=np.asarray(cov, float),
+                 x_prior=np.zeros(3), score=0.0, score_per_point=0.0, n_points=100, fraction_on_field=1.0,
+                 degenerate=False, converged=True, run_time_s=0.0)
+
+
+def test_both_ways_fusion_is_the_information_weighted_mean_of_two_independent_estimates():
+    """Monte Carlo, independent of the formula: draws of x_ij ~ N(x, Σ_a) and of x_ji ~ N(⊖x, Σ_b);
+    the fused error (scale 1) is unbiased and its spread is the predicted (Σ_a⁻¹ + J Σ_b Jᵀ⁻¹)⁻¹:
+    NEES mean 3 ± 0.15; with the same estimate both ways the fusion returns it, its covariance
+    halved and scaled."""
+    rng = np.random.default_rng(5)
+    x = np.array([2.0, -1.0, math.radians(25.0)])
+    Ca = np.diag([0.04, 0.01, math.radians(1.0) ** 2])
+    Cb = np.diag([0.01, 0.03, math.radians(0.5) ** 2])
+    la, lb = np.linalg.cholesky(Ca), np.linalg.cholesky(Cb)
+    xb_true = ominus(x)
+    nees, errs = [], []
+    for _ in range(3000):
+        a = x + la @ rng.standard_normal(3)
+        b = xb_true + lb @ rng.standard_normal(3)
+        f = fuse_both_ways(_match(a, Ca), _match(b, Cb, 1, 0), covariance_scale=1.0)
+        e = _err(f.x_ij, x)
+        errs.append(e)
+        nees.append(e @ np.linalg.solve(f.cov, e))
+    errs = np.array(errs)
+    assert np.all(np.abs(errs.mean(0)) < 3.0 * errs.std(0) / math.sqrt(len(errs)) + 2e-3), errs.mean(0)
+    assert abs(np.mean(nees) - 3.0) < 0.15, np.mean(nees)
+    # the fused spread is smaller than either alone, along every axis
+    assert np.all(errs.std(0) < np.sqrt(np.diag(Ca))) and errs[:, 2].std() < math.radians(0.5)
+    same = fuse_both_ways(_match(x, Ca), _match(ominus(x), _inverse_cov(x, Ca), 1, 0), covariance_scale=1.3)
+    assert np.allclose(same.x_ij, x, atol=1e-12) and np.allclose(same.cov, 1.3 * Ca / 2, atol=1e-12)
+    assert same.method == "acoustic_both_ways"
+
+
+def _inverse_cov(x, C):
+    """Covariance of ⊖x by finite differences (not the library's Jacobian)."""
+    J = np.zeros((3, 3))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = 1e-6
+        J[:, k] = _err(ominus(x + d), ominus(x - d)) / 2e-6
+    return J @ C @ J.T
+
+
+def test_both_ways_recovers_a_known_displacement_and_its_prior_is_inverted():
+    """Two harbour revolutions at known poses, matched both ways from a prior off by
+    (0.4 m, −0.3 m, 4°): within 0.1 m and 0.5°; the reverse match starts from ⊖ prior."""
+    a, b = np.array([8.0, -8.0, math.pi]), np.array([5.0, -7.0, math.radians(170.0)])
+    ra = simulate_msis("harbour", "ictineu", revolutions=1, trajectory=Trajectory.static(a), seed=11)
+    rb = simulate_msis("harbour", "ictineu", revolutions=1, trajectory=Trajectory.static(b), seed=12)
+    x_true = oplus(ominus(oplus(a, ra.x_vehicle_sonar)), oplus(b, rb.x_vehicle_sonar))
+    fa, fb = acoustic_field(ra.beams).pyramid(FieldParams().levels_m), acoustic_field(rb.beams).pyramid(FieldParams().levels_m)
+    sa, sb = range_scan(ra.beams), range_scan(rb.beams)
+    x0 = x_true + [0.4, -0.3, math.radians(4.0)]
+    m_ab = match_field(fa, sb, x0, i=0, j=1)
+    m_ba = match_field(fb, sa, ominus(x0), i=1, j=0)
+    f = fuse_both_ways(m_ab, m_ba)
+    e = _err(f.x_ij, x_true)
+    assert math.hypot(e[0], e[1]) < 0.1 and abs(math.degrees(e[2])) < 0.5, e
+    assert np.all(np.linalg.eigvalsh(f.cov) > 0)
+    # through a mission's histories: the dead-reckoning prior, inverted for the reverse match
+    r, h, xt = _mission("pool", "micron", 2, "lawnmower", 3)
+    mp = match_pair(h, 0, 1, both_ways=True)
+    e = _err(mp.x_ij, _truth(xt, 0, 1))
+    assert mp.method == "acoustic_both_ways" and math.hypot(e[0], e[1]) < 0.15 and abs(math.degrees(e[2])) < 2.5, e
+
+
 def test_icp_matches_open3d_point_to_point_on_the_plane():
     o3d = pytest.importorskip("open3d")
     rng = np.random.default_rng(0)
@@ -228,6 +296,8 @@ def test_real_miniking_second_turn_matches_the_first_within_20cm_and_1deg():
     m = match_pair(h, 0, 1)
     assert math.hypot(m.x_ij[0], m.x_ij[1]) < 0.2 and abs(math.degrees(m.x_ij[2])) < 1.0, m.x_ij
     assert not m.degenerate and m.fraction_on_field > 0.9
+    mb = match_pair(h, 0, 1, both_ways=True)
+    assert math.hypot(mb.x_ij[0], mb.x_ij[1]) < 0.2 and abs(math.degrees(mb.x_ij[2])) < 1.0, mb.x_ij
 
 
 # ------------------------------------------------------------------------------------------ uses
@@ -288,6 +358,11 @@ def test_cli_match_and_localize_on_the_real_scan(tmp_path):
     assert all((out / n).is_file() for n in ("matches.json", "trajectory_corrected.csv", "map.npz", pair["png"]))
     p = _cli("match", real(FULL), "--out", out)
     assert p.returncode == 2 and "--force" in p.stderr
+    p = _cli("match", real(FULL), "--out", tmp_path / "both", "--both-ways", "--no-png", "--json")
+    assert p.returncode == 0, p.stderr
+    both = json.loads(p.stdout)
+    assert both["both_ways"] is True and both["pairs"][0]["method"] == "acoustic_both_ways"
+    assert math.hypot(both["pairs"][0]["displacement"]["x"], both["pairs"][0]["displacement"]["y"]) < 0.2
     q = _cli("localize", real(FULL), "--map", out / "map.npz", "--out", tmp_path / "l", "--particles", "3000", "--json")
     assert q.returncode == 0, q.stderr
     loc = json.loads(q.stdout)

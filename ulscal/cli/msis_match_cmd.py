@@ -43,6 +43,9 @@ def add_msis_match_parsers(ss) -> None:
                         "pairs i ≠ j as a list I:J,I:J (default: %(default)s)")
     m.add_argument("--method", default="acoustic", choices=["acoustic", "sog", "ndt", "icp_point", "icp_line"],
                    help="acoustic likelihood field (seed 001), or a baseline on the range scans (default: %(default)s)")
+    m.add_argument("--both-ways", action="store_true",
+                   help="also match each pair the other way (i onto j) and fuse the two displacements, weighted "
+                        "by their covariances: smaller errors, twice the matching time (docs/msis_matching.md)")
     m.add_argument("--no-png", action="store_true", help="do not draw the score surfaces")
     _output_folder_args(m)
     m.set_defaults(func=run_match)
@@ -163,7 +166,7 @@ def _match(args, out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     matches, rows = [], []
     for i, j in pairs:
-        m = match_pair(hist, i, j, method=args.method)
+        m = match_pair(hist, i, j, method=args.method, both_ways=args.both_ways)
         matches.append(m)
         row = m.to_dict()
         if not args.no_png:
@@ -180,7 +183,7 @@ def _match(args, out: Path) -> int:
     fmap = mosaic([hist.field_base(k) for k in range(len(hist))], x_world_frames=x_nodes)
     fmap.save(out / "map.npz")
     doc = {"recording": str(args.recording), "revolutions": len(hist), "navigation": hist.track.source,
-           "method": args.method, "pairs": rows,
+           "method": args.method, "both_ways": bool(args.both_ways), "pairs": rows,
            "revolution_frames": [{"revolution": k, "time_s": hist.centre_time_s(k),
                                   "x_world_sonar_dead_reckoning": hist.x_world_sonar(k).tolist(),
                                   "x_world_sonar_corrected": x_nodes[k].tolist()} for k in range(len(hist))],

@@ -71,8 +71,9 @@ from ulscal.msis.beams import MsisError
 from ulscal.msis.likelihood import Histories, LikelihoodField, RangeScan, ndt_field, sog_field
 
 __all__ = ["MatchError", "MatchParams", "Match", "score", "score_poses", "match_field", "icp", "match_pair",
-           "score_surface", "METHODS", "multi_gap_pairs", "PoseGraph", "correct_trajectory", "mosaic", "MclParams",
-           "MclResult", "monte_carlo_localisation", "save_match_png", "save_localization_png"]
+           "fuse_both_ways", "BOTH_WAYS_COVARIANCE_SCALE", "score_surface", "METHODS", "multi_gap_pairs",
+           "PoseGraph", "correct_trajectory", "mosaic", "MclParams", "MclResult", "monte_carlo_localisation",
+           "save_match_png", "save_localization_png"]
 
 #: The methods of `match_pair`.
 METHODS = ("acoustic", "sog", "ndt", "icp_point", "icp_line")
@@ -515,13 +516,70 @@ def _range_pyramid(kind: str, scan: RangeScan, levels_m, resolution_m: float, fl
     return base.pyramid(levels_m)
 
 
+#: Multiplies the fused covariance of a both-ways match (`fuse_both_ways`): the two directions
+#: share their revolutions' data, so their information does not simply add. Calibrated on simulated
+#: harbour transects the benchmark does not use (seeds 100–102, 120 pairs, acoustic field: mean
+#: NEES of the unscaled fusion 3.94 → 3.0).
+BOTH_WAYS_COVARIANCE_SCALE = 1.3
+
+
+def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_WAYS_COVARIANCE_SCALE) -> Match:
+    """One displacement ``x_ij`` from the match of j onto i and that of i onto j.
+
+    ``m_ji`` (the pose of frame i in frame j) is inverted (``⊖``, its covariance through the
+    Jacobian of the inversion) and the two estimates are averaged with their information,
+    linearised about ``m_ij``: ``x = x_ij + Σ Σ_ji'⁻¹ (x_ji' − x_ij)``, ``Σ = s (Σ_ij⁻¹ + Σ_ji'⁻¹)⁻¹``
+    with ``s`` = ``covariance_scale``. The two matches use different scans and different fields
+    (``S_j`` on ``I_i``, ``S_i`` on ``I_j``), so their errors are partly independent.
+
+    Parameters
+    ----------
+    m_ij, m_ji : Match
+        The two directions of one pair (same method).
+    covariance_scale : float
+        Multiplies the fused covariance.
+
+    Returns
+    -------
+    Match
+        ``method`` gets the suffix ``"_both_ways"``; ``score``, ``n_points`` and
+        ``fraction_on_field`` are those of ``m_ij``; ``degenerate`` if either is, ``converged``
+        if both are; the run time is the sum.
+    """
+    x_b = ominus(m_ji.x_ij)
+    J = ominus_jacobian(m_ji.x_ij)
+    C_b = J @ m_ji.cov @ J.T
+    d = x_b - m_ij.x_ij
+    d[2] = wrap_angle(d[2])
+    I_a, I_b = np.linalg.inv(m_ij.cov), np.linalg.inv(C_b)
+    C = np.linalg.inv(I_a + I_b)
+    x = m_ij.x_ij + C @ I_b @ d
+    x[2] = float(wrap_angle(x[2]))
+    C = covariance_scale * 0.5 * (C + C.T)
+    return Match(i=m_ij.i, j=m_ij.j, method=m_ij.method + "_both_ways", x_ij=x, cov=C, x_prior=m_ij.x_prior,
+                 score=m_ij.score, score_per_point=m_ij.score_per_point, n_points=m_ij.n_points,
+                 fraction_on_field=m_ij.fraction_on_field, degenerate=m_ij.degenerate or m_ji.degenerate,
+                 converged=m_ij.converged and m_ji.converged, run_time_s=m_ij.run_time_s + m_ji.run_time_s)
+
+
 def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", params: MatchParams | None = None,
-               x_prior=None, prior_cov=None) -> Match:
+               x_prior=None, prior_cov=None, both_ways: bool = False) -> Match:
     """Match revolution j onto revolution i of a mission with one of `METHODS` (module doc).
 
     ``x_prior`` (default: the dead-reckoning prior `Histories.prior`) starts the search;
     ``prior_cov`` widens its window (default: the dead reckoning's, for the field methods).
+    ``both_ways``: also match i onto j (from the inverse prior, with its covariance carried
+    through the inversion) and fuse the two (`fuse_both_ways`).
     """
+    if both_ways:
+        a = match_pair(hist, i, j, method=method, params=params, x_prior=x_prior, prior_cov=prior_cov)
+        xp = hist.prior(i, j)[0] if x_prior is None else np.asarray(x_prior, dtype=np.float64)
+        cp = None
+        if prior_cov is not None:
+            Jp = ominus_jacobian(xp)
+            cp = Jp @ np.asarray(prior_cov, dtype=np.float64) @ Jp.T
+        b = match_pair(hist, j, i, method=method, params=params, x_prior=ominus(xp), prior_cov=cp)
+        return fuse_both_ways(a, b)
     if i == j:
         raise MatchError(f"a revolution is not matched against itself (i = j = {i})")
     for k in (i, j):
