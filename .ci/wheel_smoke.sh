@@ -39,7 +39,8 @@ whl=("$tmp"/wheel/ulscal-*.whl)
 say "built $(basename "${whl[0]}")"
 
 # 2. what the wheel must hold: every top-level jig_models/*.json as ulscal/data/jig_models/, the
-#    device profiles, the protocol table, py.typed, __main__.py; nothing outside ulscal/
+#    device profiles, the protocol table, the report templates, py.typed, __main__.py; nothing
+#    outside ulscal/
 "$py" - "${whl[0]}" "$here" <<'PY' || die "wheel contents"
 import sys, zipfile
 from pathlib import Path
@@ -47,6 +48,7 @@ names = set(zipfile.ZipFile(sys.argv[1]).namelist())
 root = Path(sys.argv[2])
 need = {f"ulscal/data/jig_models/{p.name}" for p in (root / "jig_models").glob("*.json")}
 need |= {f"ulscal/data/devices/{p.name}" for p in (root / "ulscal/data/devices").glob("*.json")}
+need |= {f"ulscal/io/templates/{p.name}" for p in (root / "ulscal/io/templates").iterdir() if p.is_file()}
 need |= {"ulscal/protocol/messages.json", "ulscal/py.typed", "ulscal/__main__.py", "ulscal/cli/main.py"}
 missing = sorted(need - names)
 stray = sorted(n for n in names if not n.startswith(("ulscal/", "ulscal-")))
@@ -142,5 +144,6 @@ case $rc in
     *) cat report.txt >&2; die "ulscal report exit $rc (2 = bad input: the installed package is broken)" ;;
 esac
 [ -n "$(ls R)" ] || die "ulscal report wrote nothing into R"
+[ -s R/report.html ] || die "ulscal report wrote no R/report.html (the report templates are package data)"
 run ulscal sim msis --scene pool --revolutions 0.05 --out M
 say "OK: wheel smoke passed (install $((t_run - start)) s, checks $((SECONDS - t_run)) s)"

@@ -97,6 +97,9 @@ def test_the_build_configuration_ships_every_data_file():
         assert list(PKG.glob(pat)), f"package-data pattern {pat!r} matches no file"
     shipped = {p.relative_to(PKG).as_posix() for pat in patterns for p in PKG.glob(pat)}
     assert {"data/devices/uls100.json", "protocol/messages.json"} <= shipped
+    from ulscal.io.report_html import TEMPLATE_FILES
+
+    assert {f"io/templates/{name}" for name in TEMPLATE_FILES} <= shipped          # the report builder's
     hook, cls = conf["cmdclass"]["build_py"].rsplit(".", 1)
     spec = importlib.util.spec_from_file_location(hook, ROOT / f"{hook}.py")
     mod = importlib.util.module_from_spec(spec)

@@ -80,7 +80,7 @@ def test_passing_report_files_header_keys_and_exit_0(cloud, tmp_path, capsys):
     assert all(0.5 < b["rms_over_reported"] < 1.5 for b in dv["by_range"] if b["n"] > 1000)
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 5
-    assert not re.search(r'(src|href)="(?!data:)', html)                  # self-contained
+    assert not re.search(r'(src|href)="(?!data:|#)', html)                # self-contained (in-page links only)
     assert "ULS100-SIM-0001" in html and "PASS" in html and "L_near_H1" in html
 
 

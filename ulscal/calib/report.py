@@ -6,7 +6,9 @@ later stages (laser plane, rig, head axis, verdict) add sections without touchin
 layout: subclass `Section` and ``report.add(section)``.
 
 ``Report.write(out_dir)`` writes ``report.json``, ``report.html`` (PNG plots embedded as base64,
-so the page can be mailed alone) and the PNG files beside them.
+so the page can be mailed alone; laid out by `ulscal.io.report_html`, the builder every ulscal
+report shares) and the PNG files beside them. A section with ``in_json = False`` shows on the
+page only (the station's verdict, laser plane and head: their numbers are in ``station.json``).
 
 `IntrinsicsSection` shows an `IntrinsicsResult`: residual vectors over the image (quiver, with
 the arrow scale stated), per-view RMS bars (rejected views marked), corner coverage map, residual
@@ -16,10 +18,7 @@ its reason.
 
 from __future__ import annotations
 
-import base64
 import datetime
-import html
-import io
 import json
 import math
 from pathlib import Path
@@ -27,44 +26,22 @@ from pathlib import Path
 import numpy as np
 
 from ulscal.io.files import to_plain
+from ulscal.io.report_html import Markup, figure, kv_table, num, page, png_bytes, table
 
 __all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report", "INTRINSICS_REPORT_FILES"]
 
 
-def _esc(x) -> str:
-    return html.escape(str(x))
-
-
-def _fmt(x, digits: int = 6) -> str:
-    if x is None:
-        return "—"
-    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
-        return str(int(x))
-    x = float(x)
-    if x == 0.0:
-        return "0"
-    if abs(x) >= 1e4 or abs(x) < 1e-3:
-        return f"{x:.{digits - 1}e}"
-    return f"{x:.{digits}g}"
-
-
-def _table(header, rows, cls="") -> str:
-    h = "".join(f"<th>{_esc(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
-    return f'<table class="{cls}"><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return buf.getvalue()
-
-
 def _plain(x):
     return to_plain(x, nonfinite="null")
+
+
+def _meta_text(v) -> str:
+    """A ``meta`` value as a reader sees it: lists joined, mappings as ``key: value``."""
+    if isinstance(v, dict):
+        return "; ".join(f"{k}: {_meta_text(x)}" for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_meta_text(x) for x in v)
+    return num(v)
 
 
 class Section:
@@ -72,6 +49,8 @@ class Section:
 
     key = "section"
     title = "Section"
+    #: Whether the section's numbers and figure files go into ``report.json``.
+    in_json = True
 
     def to_json(self) -> dict:
         """The section's numbers (JSON-able)."""
@@ -81,9 +60,10 @@ class Section:
         """``[(name, png_bytes, caption), …]``."""
         return []
 
-    def html(self, figure_html: dict) -> str:
-        """The section's HTML body; ``figure_html[name]`` is the ``<figure>`` of each figure."""
-        return "".join(figure_html.values())
+    def html(self, figure_html: dict) -> Markup:
+        """The section's HTML body (`Markup`, made with `ulscal.io.report_html`);
+        ``figure_html[name]`` is the ``<figure>`` of each figure, its PNG embedded."""
+        return Markup("").join(figure_html.values())
 
 
 class Report:
@@ -102,12 +82,13 @@ class Report:
 
     def to_json(self) -> dict:
         return _plain({"schema": "ulscal.report/1", "title": self.title, "meta": self.meta,
-                       "sections": {s.key: s.to_json() for s in self.sections}})
+                       "sections": {s.key: s.to_json() for s in self.sections if s.in_json}})
 
-    def write(self, out_dir) -> tuple[Path, Path]:
+    def write(self, out_dir, *, page_title: str | None = None, intro=()) -> tuple[Path, Path]:
         """Write ``report.json``, ``report.html`` and the PNGs into ``out_dir`` (created).
 
-        Returns (html_path, json_path).
+        ``page_title`` titles the HTML page (default: the report's ``title``, which
+        ``report.json`` keeps); ``intro`` adds paragraphs under it. Returns (html_path, json_path).
         """
         import matplotlib
 
@@ -117,8 +98,7 @@ class Report:
         created = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
         doc = self.to_json()
         doc["created_utc"] = created
-        parts = []
-        toc = []
+        sections = []
         for s in self.sections:
             figs = {}
             files = []
@@ -126,35 +106,19 @@ class Report:
                 fname = f"{s.key}_{name}.png"
                 (out / fname).write_bytes(png)
                 files.append(fname)
-                b64 = base64.b64encode(png).decode("ascii")
-                figs[name] = (f'<figure><img alt="{_esc(caption)}" src="data:image/png;base64,{b64}">'
-                              f'<figcaption>{_esc(caption)} <span class="file">({_esc(fname)})</span>'
-                              "</figcaption></figure>")
-            doc["sections"][s.key]["figure_files"] = files
-            toc.append(f'<li><a href="#{_esc(s.key)}">{_esc(s.title)}</a></li>')
-            parts.append(f'<section id="{_esc(s.key)}"><h2>{_esc(s.title)}</h2>{s.html(figs)}</section>')
-        meta_rows = [(_esc(k), _esc(json.dumps(v) if isinstance(v, (list, dict)) else v)) for k, v in self.meta.items()]
-        page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{_esc(self.title)}</title>
-<style>
-body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; color: #222; }}
-table {{ border-collapse: collapse; margin: 0.8em 0; }}
-th, td {{ border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }}
-th {{ background: #eee; }} td:first-child, th:first-child {{ text-align: left; }}
-figure {{ display: inline-block; margin: 0.5em; vertical-align: top; }}
-figure img {{ max-width: 100%; }} figcaption {{ font-size: 0.9em; color: #444; max-width: 40em; }}
-.file {{ color: #888; }} .bad {{ color: #b00; }} .note {{ color: #555; font-style: italic; }}
-</style></head><body>
-<h1>{_esc(self.title)}</h1>
-<p>Created {_esc(created)}. The same numbers are in <code>report.json</code>.</p>
-{_table(("", ""), meta_rows) if meta_rows else ""}
-<ul>{"".join(toc)}</ul>
-{"".join(parts)}
-</body></html>
-"""
+                figs[name] = figure(png, caption, file=fname)
+            if s.in_json:
+                doc["sections"][s.key]["figure_files"] = files
+            sections.append((s.key, s.title, s.html(figs)))
+        meta_rows = [(k, _meta_text(v)) for k, v in self.meta.items()]
+        title = page_title or self.title
+        html = page(title, sections,
+                    intro=[Markup("Created {}. The same numbers are in <code>report.json</code>.").format(created),
+                           *intro],
+                    header_table=kv_table(meta_rows) if meta_rows else "")
         html_path = out / "report.html"
         json_path = out / "report.json"
-        html_path.write_text(page, encoding="utf-8")
+        html_path.write_text(html, encoding="utf-8")
         json_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         return html_path, json_path
 
@@ -237,7 +201,7 @@ class IntrinsicsSection(Section):
         ax.set_xlabel("u (px)")
         ax.set_ylabel("v (px)")
         ax.set_title(f"Residuals observed − projected, arrows magnified ×{S:g}")
-        out.append(("residual_vectors", _png(fig),
+        out.append(("residual_vectors", png_bytes(fig),
                     f"Reprojection residuals of all {len(mag)} corners of the {r.n_views_used} used views, drawn "
                     f"at the corners and magnified {S:g}× (an arrow of {S:g} px on the image axes is a 1 px "
                     f"residual; red reference arrow: {ref:g} px). Colour: residual length."))
@@ -269,7 +233,7 @@ class IntrinsicsSection(Section):
             Patch(color="#c03030", label="rejected outlier"), Patch(color="#888888", label="× no corners")]
         ax.legend(handles=handles, fontsize=7, loc="upper right")
         ax.set_title("RMS reprojection error per view")
-        out.append(("view_rms", _png(fig),
+        out.append(("view_rms", png_bytes(fig),
                     "True RMS (sqrt of the mean squared residual) per view. Red: views rejected as outliers (their "
                     "RMS in the round that dropped them); grey ×: images without corners."))
 
@@ -289,7 +253,7 @@ class IntrinsicsSection(Section):
         ax.set_aspect("equal")
         fig.colorbar(im, ax=ax, label="corners per cell", shrink=0.7)
         ax.set_title(f"Corner coverage: {100 * r.coverage:.0f} % of {gc}×{gr} cells")
-        out.append(("coverage", _png(fig),
+        out.append(("coverage", png_bytes(fig),
                     f"Corners of the used views over the image; cells of a {gc}×{gr} grid shaded by their corner "
                     f"count. {100 * r.coverage:.0f} % of the cells hold at least one corner: distortion is "
                     "extrapolated, not measured, in the empty ones."))
@@ -303,54 +267,57 @@ class IntrinsicsSection(Section):
         ax.set_ylabel("corners")
         ax.legend()
         ax.set_title("Residual lengths")
-        out.append(("residual_histogram", _png(fig),
+        out.append(("residual_histogram", png_bytes(fig),
                     f"Lengths of the {len(mag)} residuals; the RMS is sqrt(mean |e|²) = {r.rms_px:.4f} px."))
         return out
 
     # ------------------------------------------------------------------ html
-    def html(self, figure_html: dict) -> str:
+    def html(self, figure_html: dict) -> Markup:
         r = self.r
         rows = []
         for n, v, s in zip(r.param_names, r.params, r.sigma):
             free = n in r.free
-            rel = f"{100 * s / abs(v):.3g} %" if free and v != 0 else "—"
-            rows.append((_esc(n), _fmt(v, 8), _fmt(s, 3) if free else "fixed", rel))
-        params = _table(("parameter", "value", "σ (1 std)", "σ / |value|"), rows)
+            rel = num(100 * s / abs(v), 3, unit="%", why="σ not estimated") if free and v != 0 else "—"
+            unit = "px" if n.endswith("_px") else "1"
+            rows.append((n, num(v, 8), num(s, 3, why="not estimated") if free else "fixed", unit, rel))
+        params = table(("parameter", "value", "σ (1 std)", "unit", "σ / |value|"), rows)
         hold = r.holdout
-        figs = [("true RMS over all corners (px)", _fmt(r.rms_px, 5)),
-                ("OpenCV's returned RMS (px)", _fmt(r.rms_opencv_px, 5)),
-                ("held-out RMS (px), pose-only refit", _fmt(hold.holdout_rms_px, 5) if hold else "—"),
-                ("training RMS of the split (px)", _fmt(hold.train_rms_px, 5) if hold else "—"),
-                ("per-coordinate residual σ (px)", _fmt(r.residual_sigma_px, 5)),
+        no_split = "no held-out split"
+        figs = [("true RMS over all corners", num(r.rms_px, 5, unit="px")),
+                ("OpenCV's returned RMS", num(r.rms_opencv_px, 5, unit="px")),
+                ("held-out RMS, pose-only refit", num(hold.holdout_rms_px, 5, unit="px") if hold else no_split),
+                ("training RMS of the split", num(hold.train_rms_px, 5, unit="px") if hold else no_split),
+                ("per-coordinate residual σ", num(r.residual_sigma_px, 5, unit="px")),
                 ("views used / outliers / without corners",
                  f"{r.n_views_used} / {len(r.rejected)} / {len(self.det_rejected)}"),
                 ("corners used", str(r.n_corners)),
-                ("image coverage", f"{100 * r.coverage:.1f} %"),
-                ("distortion model", _esc(r.model)),
-                ("image size (px)", f"{r.image_size[0]} × {r.image_size[1]}")]
-        figures_tbl = _table(("figure", "value"), figs)
-        split = ""
+                ("image coverage", num(100 * r.coverage, decimals=1, unit="%")),
+                ("distortion model", r.model),
+                ("image size", f"{r.image_size[0]} × {r.image_size[1]} px")]
+        figures_tbl = table(("figure", "value"), figs)
+        split = Markup("")
         if hold:
-            split = (f"<p>Held-out split: trained on {len(hold.train)} views, held out "
-                     f"{_esc(', '.join(hold.held_out))}; each held-out view gets a pose-only refit "
-                     "(cv2.solvePnP, SOLVEPNP_ITERATIVE) with the training intrinsics fixed.</p>"
-                     + _table(("held-out view", "RMS (px)"),
-                              [(_esc(n), _fmt(v, 4)) for n, v in hold.view_rms_px.items()]))
-        worst = _table(("view", "corner", "|e| (px)", "u (px)", "v (px)", "du (px)", "dv (px)"),
-                       [(_esc(w["view"]), str(w["corner"]), _fmt(w["residual_px"], 4), _fmt(w["u_px"], 6),
-                         _fmt(w["v_px"], 6), _fmt(w["du_px"], 3), _fmt(w["dv_px"], 3)) for w in r.worst])
-        rej_rows = ([(_esc(n), "no corners", _esc(why)) for n, why in self.det_rejected.items()]
-                    + [(_esc(n), "outlier", _esc(why)) for n, why in r.rejected.items()])
-        rejected = (_table(("file", "stage", "reason"), rej_rows, "bad") if rej_rows
-                    else "<p>No image was rejected.</p>")
-        rule = f"<p>Outlier rule: {_esc(r.outlier_rule.describe())}.</p>" if r.outlier_rule else \
-            "<p>No outlier rejection.</p>"
-        notes = "".join(f'<p class="note">{_esc(n)}</p>' for n in r.notes)
-        return ("<h3>Figures</h3>" + figures_tbl + "<h3>Parameters</h3>" + params
-                + "<p>σ from the Jacobian of the reprojection (poses eliminated), scaled by the residual variance; "
-                  "OpenCV's stdDeviationsIntrinsics are in report.json (sigma_opencv).</p>"
-                + split + "<h3>Plots</h3>" + "".join(figure_html.values())
-                + "<h3>Largest residuals</h3>" + worst + "<h3>Rejected images</h3>" + rule + rejected + notes)
+            split = (Markup("<p>Held-out split: trained on {} views, held out {}; each held-out view gets a pose-only "
+                            "refit (cv2.solvePnP, SOLVEPNP_ITERATIVE) with the training intrinsics fixed.</p>")
+                     .format(len(hold.train), ", ".join(hold.held_out))
+                     + table(("held-out view", "RMS (px)"), [(n, num(v, 4)) for n, v in hold.view_rms_px.items()]))
+        worst = table(("view", "corner", "|e| (px)", "u (px)", "v (px)", "du (px)", "dv (px)"),
+                      [(w["view"], str(w["corner"]), num(w["residual_px"], 4), num(w["u_px"], 6),
+                        num(w["v_px"], 6), num(w["du_px"], 3), num(w["dv_px"], 3)) for w in r.worst])
+        rej_rows = ([(n, "no corners", why) for n, why in self.det_rejected.items()]
+                    + [(n, "outlier", why) for n, why in r.rejected.items()])
+        rejected = (table(("file", "stage", "reason"), rej_rows, align="lll", cls="bad") if rej_rows
+                    else Markup("<p>No image was rejected.</p>"))
+        rule = (Markup("<p>Outlier rule: {}.</p>").format(r.outlier_rule.describe()) if r.outlier_rule
+                else Markup("<p>No outlier rejection.</p>"))
+        notes = Markup("").join(Markup('<p class="note">{}</p>').format(n) for n in r.notes)
+        return (Markup("<h3>Figures</h3>") + figures_tbl + Markup("<h3>Parameters</h3>") + params
+                + Markup("<p>σ from the Jacobian of the reprojection (poses eliminated), scaled by the residual "
+                         "variance; OpenCV's stdDeviationsIntrinsics are in report.json (sigma_opencv). Unit 1: "
+                         "a dimensionless distortion coefficient.</p>")
+                + split + Markup("<h3>Plots</h3>") + Markup("").join(figure_html.values())
+                + Markup("<h3>Largest residuals</h3>") + worst + Markup("<h3>Rejected images</h3>") + rule + rejected
+                + notes)
 
 
 #: The files `write_intrinsics_report` writes into its folder (fnmatch patterns: the PNGs are

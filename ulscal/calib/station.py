@@ -29,7 +29,6 @@ and does, in order (DESIGN §6, thesis §3.6):
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +37,6 @@ import numpy as np
 
 from ulscal.calib.errors import CalibrationError
 from ulscal.errors import read_json_object
-from ulscal.io.files import to_plain
 
 __all__ = ["Thresholds", "StationResult", "run_station", "rig_pose_from_image", "rig_slides_m",
            "STATION_SCHEMA", "DEFAULT_RIG_STOPS", "DEFAULT_RIG_SLIDES_M", "station_report_files"]
@@ -397,8 +395,9 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     res.figures["laser_plane"] = lp.to_dict(T_head_cam)
     res.figures["T_head_cam"] = T_head_cam.tolist()
     if report_dir is not None:
-        res.report_dir = _write_station_report(Path(report_dir), intr, det, lp, head_res, checks, passed, res,
-                                               rejected=rej)
+        from ulscal.calib.station_report import write_station_report
+
+        res.report_dir = write_station_report(report_dir, intr, rej, lp, head_res, checks, passed, res)
     return res
 
 
@@ -408,57 +407,3 @@ def station_report_files() -> tuple[str, ...]:
     from ulscal.calib.report import INTRINSICS_REPORT_FILES
 
     return (*INTRINSICS_REPORT_FILES, "station.json", "laser_plane_residuals.png")
-
-
-def _write_station_report(report_dir: Path, intr, det, lp, head_res, checks, passed, res, rejected=None) -> Path:
-    """HTML + JSON report: the intrinsics sections plus the station's checks and laser/head figures."""
-    from ulscal.calib.report import write_intrinsics_report
-
-    report_dir.mkdir(parents=True, exist_ok=True)
-    write_intrinsics_report(report_dir, intr, detection_rejected=det.rejected if rejected is None else rejected)
-    station = {"verdict": "PASS" if passed else "FAIL", "checks": checks, "laser_plane": lp.to_dict(),
-               "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds}
-    (report_dir / "station.json").write_text(json.dumps(to_plain(station), indent=1))
-    rows = "".join(f"<tr><td>{c['check']}</td><td>{c['value']:.6g} {c['unit']}</td><td>{'≤' if c['kind']=='max' else '≥'} "
-                   f"{c['limit']:.6g}</td><td style='color:{'green' if c['pass'] else 'red'}'>{'pass' if c['pass'] else 'FAIL'}</td></tr>"
-                   for c in checks)
-    html_path = report_dir / "report.html"
-    html = html_path.read_text()
-    block = (f"<h2>Station verdict: {'PASS' if passed else 'FAIL'}</h2><table border=1 cellpadding=4>"
-             f"<tr><th>check</th><th>value</th><th>limit</th><th>result</th></tr>{rows}</table>"
-             f"<h2>Laser plane</h2><pre>{json.dumps(to_plain(lp.to_dict()), indent=1)}</pre>")
-    png = _laser_plane_plot(report_dir / "laser_plane_residuals.png", lp)
-    if png is not None:
-        block += (f"<figure><img src='{png.name}' alt='laser-plane residuals'><figcaption>Distance of every "
-                  "stripe point (on the rig plates) from the fitted laser plane, against its image row, per "
-                  "plate; RANSAC outliers are not shown.</figcaption></figure>")
-    if head_res is not None:
-        block += f"<h2>Head geometry</h2><pre>{json.dumps(to_plain(head_res.to_dict()), indent=1)}</pre>"
-    html = html.replace("<body>", "<body>" + block, 1) if "<body>" in html else block + html
-    html_path.write_text(html)
-    return report_dir
-
-
-def _laser_plane_plot(path: Path, lp):
-    """Laser-plane residuals (mm) against image row, per plate; returns the path or None."""
-    if lp.residuals_m is None or len(lp.residuals_m) == 0:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
-    names = list(lp.points_per_plate)
-    for k, name in enumerate(names):
-        sel = lp.plate_index == k
-        ax.plot(lp.rows_px[sel], lp.residuals_m[sel] * 1e3, ".", ms=3, label=f"{name} ({int(sel.sum())} points)")
-    ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xlabel("image row v, px")
-    ax.set_ylabel("distance from the plane, mm")
-    ax.set_title(f"laser plane: RMS {lp.rms_m * 1e3:.3f} mm, normal σ {np.degrees(lp.normal_sigma_rad):.4f}°, "
-                 f"offset σ {lp.offset_sigma_m * 1e3:.3f} mm")
-    ax.legend()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -89,7 +89,7 @@ def _corners(args, out: Path) -> int:
     out.mkdir(exist_ok=True)
     save_corners_png(out / "corners.png", beams, run, poses=poses, x_vehicle_sonar=x_vs,
                      title=f"{Path(args.recording).name}: preset {args.preset}")
-    atomic_write_text(out / "corners.html", corners_html(doc, "corners.png"))
+    atomic_write_text(out / "corners.html", corners_html(doc, (out / "corners.png").read_bytes(), png_name="corners.png"))
     atomic_write_text(out / "corners.json", json.dumps(doc, indent=1) + "\n")
     if args.json:
         print(json.dumps(doc, indent=1))

@@ -1,1 +1,1 @@
-"""File I/O at the edges: JSON-safe conversion and atomic writes (point clouds and images later)."""
+"""File I/O at the edges: JSON-safe conversion, atomic writes, point clouds and the HTML report builder (`report_html`)."""

@@ -15,23 +15,23 @@ Outputs in ``out_dir``:
   ``uncertainty_mm`` (expanded, k = 2), ``pass``, ``decision_iso14253_1``, ``n_points``,
   ``fit_rms_mm``, ``details``; angles in ``_deg``), ``registration``, ``deviation`` (summary,
   by range, by incidence, by object), ``figures`` and ``notes``;
-- ``report.html``: the same numbers, self-contained (the PNGs embedded as base64);
+- ``report.html``: the same numbers, self-contained (the PNGs embedded as base64; laid out by
+  `ulscal.io.report_html`): a quantity without a value reads "not measured" and why, never ``nan``;
 - ``deviation_map.png``, ``error_vs_range.png``, ``error_vs_incidence.png``,
   ``deviation_histogram.png``, ``features.png``.
 """
 
 from __future__ import annotations
 
-import base64
 import datetime
-import html
-import io
 import json
 from pathlib import Path
 
 import numpy as np
 
 from ulscal import __version__
+from ulscal.io.report_html import (DASH, NBSP, Markup, figure, kv_table, matrix_table, not_measured, num, page,
+                                   png_bytes, table, vec)
 
 __all__ = ["run_report", "build_report", "write_report", "REPORT_SCHEMA", "summary_table"]
 
@@ -121,12 +121,7 @@ def build_report(scan, jig, *, coarse: str = "auto", seed: int = 0, T_init=None,
 # ------------------------------------------------------------------------------------------
 
 def _png(fig) -> bytes:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig, dpi=100)
 
 
 def _figures(doc, arrays) -> list[tuple[str, bytes, str]]:
@@ -221,129 +216,164 @@ def _figures(doc, arrays) -> list[tuple[str, bytes, str]]:
 # writing
 # ------------------------------------------------------------------------------------------
 
-def _esc(x) -> str:
-    return html.escape("—" if x is None else str(x))
+def _text(x) -> str:
+    """A header field as text: ``"—"`` when absent."""
+    return DASH if x is None else str(x)
 
 
-def _num(x, digits=3) -> str:
-    if x is None:
-        return "—"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    try:
-        return f"{float(x):.{digits}f}"
-    except (TypeError, ValueError):
-        return _esc(x)
+def _verdict(doc) -> Markup:
+    return Markup('<span class="{}">{}</span>').format("ok" if doc["verdict"] == "PASS" else "bad", doc["verdict"])
 
 
-def _table(header, rows) -> str:
-    h = "".join(f"<th>{_esc(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+def _feature_rows(doc) -> list:
+    """One row a feature; a feature that could not be measured says so, and the note says why."""
+    rows = []
+    for f in doc["features"]:
+        u = "deg" if any(k.endswith("_deg") for k in f if k.startswith("nominal")) else "mm"
+        ok = f["pass"]
+        cls = "" if ok is None else ("ok" if ok else "bad")
+        unmeasured = f.get(f"measured_{u}") is None and (f["message"] or f["decision_iso14253_1"] == "not measured")
+        note = f["message"]
+        if f["kind"] == "plane" and not f["message"]:
+            d = f.get("details") or {}
+            note = (f"plane: normal {num(d.get('tilt_from_model_deg'), 3, why='not fitted')} ° and "
+                    f"{num(d.get('offset_from_model_mm'), decimals=3, why='not fitted')} mm from the model's")
+        rows.append([
+            Markup('<span title="{}">{}</span>').format(f["description"], f["name"]), f["kind"],
+            num(f.get(f"nominal_{u}"), decimals=3),
+            num(f.get(f"measured_{u}"), decimals=3, why=("see note" if note else "no value") if unmeasured else None),
+            num(f.get(f"deviation_{u}"), decimals=3), num(f.get(f"uncertainty_{u}"), decimals=3),
+            num(f.get(f"tolerance_{u}"), decimals=3), u,
+            Markup('<span class="{}">{}</span>').format(cls, DASH if ok is None else ("PASS" if ok else "FAIL")),
+            _text(f["decision_iso14253_1"]), num(f["n_points"]), num(f["fit_rms_mm"], decimals=3),
+            note])
+    return rows
+
+
+def _face_size(b) -> Markup:
+    """The boss face's measured width along x and y, mm ± 1-σ; an axis whose two edges are not both
+    determined is "not measured", with the edges' reasons."""
+    w = b.get("width_mm") or {}
+    parts = []
+    for ax in ("x", "y"):
+        if w.get(ax) is not None:
+            parts.append(f"{ax} {num(w[ax], decimals=2, sigma=w.get(f'sigma_{ax}'))}")
+            continue
+        why = "; ".join(f"{k} edge: {e.get('message') or 'not determined'}" for k, e in b["edges"].items()
+                        if k[1:] == ax and not e.get("ok")) or "its edges are not determined"
+        parts.append(f"{ax} {not_measured(why)}")
+    return Markup("<br>").join(parts)
+
+
+def _edge(k, e) -> str:
+    if not e.get("ok"):
+        return f"{k}{NBSP}not{NBSP}determined"
+    return (f"{k}{NBSP}{num(e['offset_mm'], decimals=2, sigma=e['sigma_mm'])}"
+            + (f"{NBSP}(wall)" if e["n_wall_points"] > 3 else ""))
+
+
+def _boss_rows(doc) -> list:
+    rows = []
+    for f in doc["features"]:
+        for name, b in (f.get("details", {}).get("bosses") or {}).items():
+            if not b.get("ok"):
+                why = not_measured(b.get("message") or "no reason recorded")
+                rows.append([name, f["name"], DASH, DASH, DASH, DASH, why])
+                continue
+            rows.append([name, f["name"], vec(b["centre_minus_nominal_mm"], decimals=3),
+                         vec(b["centre_sigma_jig_mm"], decimals=3),
+                         Markup("<br>").join(_edge(k, v) for k, v in b["edges"].items()), _face_size(b),
+                         f"face RMS {num(b['face_rms_mm'], decimals=2, unit='mm')}, {b['n_face_points']} points"])
+    return rows
+
+
+def _bins(rows, a, b, unit) -> Markup:
+    return table([f"{unit} from", "to", "n", "mean, mm", "std, mm", "RMS, mm", "p95 |dev|, mm", "reported σ, mm",
+                  "std / reported"],
+                 [[num(r[a], decimals=2), num(r[b], decimals=2), num(r["n"]), num(r["mean_mm"], decimals=3),
+                   num(r["std_mm"], decimals=3), num(r["rms_mm"], decimals=3), num(r["p95_abs_mm"], decimals=3),
+                   num(r.get("sigma_reported_rms_mm"), decimals=3, why="the cloud has no sigma_m"),
+                   num(r.get("rms_over_reported"), decimals=2, why="the cloud has no sigma_m")] for r in rows],
+                 align="r")
+
+
+#: The deviation summary's keys as a reader sees them.
+_DEVIATION_LABELS = {
+    "n": "points compared", "mean_mm": "mean (bias)", "std_mm": "standard deviation", "rms_mm": "RMS",
+    "p95_abs_mm": "95th percentile of |deviation|", "median_abs_mm": "median |deviation|",
+    "sigma_reported_rms_mm": "RMS of the points' reported σ", "rms_over_reported": "RMS / reported σ",
+    "n_total": "points in the cloud", "n_beyond_trust": "points beyond the trust distance"}
 
 
 def _html(doc, figs) -> str:
     hd = doc["header"]
     w = hd.get("water") or {}
+    blur = hd.get("cloud_blur_correction")
+    s = doc["summary"]
     head_rows = [
-        ("verdict", f'<b class="{"ok" if doc["verdict"] == "PASS" else "bad"}">{doc["verdict"]}</b> '
-                    f'({doc["summary"]["n_pass"]} of {doc["summary"]["n_toleranced"]} toleranced features pass)'),
-        ("report created (UTC)", _esc(hd["report_created_utc"])),
-        ("report software", _esc(f"ulscal {hd['report_software_version']}")),
-        ("cloud", _esc(f"{hd['cloud']['path']} ({hd['cloud']['n_points']} points, sha256 {hd['cloud']['sha256'][:16]}…)")),
-        ("device serial", _esc(hd["device_serial"])), ("device", _esc(hd["device_name"])),
-        ("calibration checksum", _esc(hd["calibration_checksum"])),
-        ("cloud made by", _esc(f"{hd['cloud_software_version']} at {hd['cloud_created_utc']} from {hd['cloud_source']}")),
-        ("stripe blur correction", _esc({True: "yes", False: "no"}.get(hd.get("cloud_blur_correction"),
-                                                                       str(hd.get("cloud_blur_correction"))))),
-        ("water", _esc(f"{w.get('temperature_c')} °C, {w.get('salinity_psu')} PSU, n = {w.get('n_water')}")),
-        ("jig model", _esc(f"{hd['jig']['name']} ({hd['jig']['source']})")),
+        ("verdict", Markup("<b>{}</b> ({} of {} toleranced features pass)").format(_verdict(doc), s["n_pass"],
+                                                                                 s["n_toleranced"])),
+        ("report created (UTC)", _text(hd["report_created_utc"])),
+        ("report software", f"ulscal {hd['report_software_version']}"),
+        ("cloud", Markup("<code>{}</code> ({} points, sha256 {}…)").format(
+            hd["cloud"]["path"], hd["cloud"]["n_points"], hd["cloud"]["sha256"][:16])),
+        ("device serial", _text(hd["device_serial"])), ("device", _text(hd["device_name"])),
+        ("calibration checksum", _text(hd["calibration_checksum"])),
+        ("cloud made by", f"{_text(hd['cloud_software_version'])} at {_text(hd['cloud_created_utc'])} "
+                          f"from {_text(hd['cloud_source'])}"),
+        ("stripe blur correction", {True: "yes", False: "no"}.get(blur, _text(blur))),
+        ("water", f"{num(w.get('temperature_c'), unit='°C')}, {num(w.get('salinity_psu'), unit='PSU')}, "
+                  f"n = {num(w.get('n_water'), 5)}"),
+        ("jig model", Markup("{} (<code>{}</code>)").format(hd["jig"]["name"], hd["jig"]["source"])),
     ]
-    feat_rows = []
-    for f in doc["features"]:
-        u = "deg" if any(k.endswith("_deg") for k in f if k.startswith("nominal")) else "mm"
-        ok = f["pass"]
-        cls = "" if ok is None else ("ok" if ok else "bad")
-        feat_rows.append([
-            f'<span title="{_esc(f["description"])}">{_esc(f["name"])}</span>', _esc(f["kind"]),
-            _num(f.get(f"nominal_{u}")), _num(f.get(f"measured_{u}")), _num(f.get(f"deviation_{u}")),
-            _num(f.get(f"uncertainty_{u}")), _num(f.get(f"tolerance_{u}")), _esc(u),
-            f'<span class="{cls}">{"—" if ok is None else ("PASS" if ok else "FAIL")}</span>',
-            _esc(f["decision_iso14253_1"]), _num(f["n_points"]), _num(f["fit_rms_mm"]), _esc(f["message"])])
     reg = doc["registration"]
-    reg_rows = [("coarse start", _esc(reg["coarse"])), ("fitness", _num(reg["fitness"])),
-                ("inlier RMSE, mm", _num(reg["inlier_rmse_mm"])), ("inlier distance, mm", _num(reg["inlier_distance_mm"])),
-                ("points used", _num(reg["n_points"])), ("σ scanner position, mm", _num(reg["sigma_position_mm"], 4)),
-                ("σ rotation, deg", _num(reg["sigma_rotation_deg"], 5)), ("conditioning", _esc(f"{reg['conditioning']:.3g}")),
-                ("restarts back to the same pose", _esc(f"{sum(v['same_pose'] for v in reg['verify'])} of {len(reg['verify'])} "
-                                                       f"(spread {reg['spread_mm']:.2e} mm, {reg['spread_deg']:.2e}°)")),
-                ("T_jig_body", "<code>" + _esc(np.array2string(np.asarray(reg["T_jig_body"]), precision=6)) + "</code>")]
+    same = sum(v["same_pose"] for v in reg["verify"])
+    reg_rows = [("coarse start", _text(reg["coarse"])), ("fitness", num(reg["fitness"], decimals=3)),
+                ("inlier RMSE", num(reg["inlier_rmse_mm"], decimals=3, unit="mm")),
+                ("inlier distance", num(reg["inlier_distance_mm"], decimals=3, unit="mm")),
+                ("points used", num(reg["n_points"])),
+                ("σ scanner position", num(reg["sigma_position_mm"], decimals=4, unit="mm")),
+                ("σ rotation", num(reg["sigma_rotation_deg"], decimals=5, unit="°")),
+                ("conditioning", num(reg["conditioning"], 3)),
+                ("restarts back to the same pose",
+                 f"{same} of {len(reg['verify'])} (spread {num(reg['spread_mm'], 3, unit='mm')}, "
+                 f"{num(reg['spread_deg'], 3, unit='°')})")]
     dv = doc["deviation"]
-    s = dv["summary"]
-    dev_rows = [(_esc(k), _num(v)) for k, v in s.items()]
-
-    def bins(rows, a, b, unit):
-        return _table([f"{unit} from", "to", "n", "mean, mm", "std, mm", "RMS, mm", "p95 |dev|, mm", "reported σ, mm",
-                       "std / reported"],
-                      [[_num(r[a], 2), _num(r[b], 2), _num(r["n"]), _num(r["mean_mm"]), _num(r["std_mm"]),
-                        _num(r["rms_mm"]), _num(r["p95_abs_mm"]), _num(r.get("sigma_reported_rms_mm")),
-                        _num(r.get("rms_over_reported"), 2)] for r in rows])
-
-    boss_rows = []
-    for f in doc["features"]:
-        for name, b in (f.get("details", {}).get("bosses") or {}).items():
-            if not b.get("ok"):
-                boss_rows.append([_esc(name), _esc(f["name"]), "—", "—", "—", "—", _esc(b.get("message"))])
-                continue
-            e = b["edges"]
-            boss_rows.append([_esc(name), _esc(f["name"]),
-                              _esc(", ".join(f"{x:+.3f}" for x in b["centre_minus_nominal_mm"])),
-                              _esc(", ".join(f"{x:.3f}" for x in b["centre_sigma_jig_mm"])),
-                              _esc(", ".join(f"{k} {v['offset_mm']:+.2f}±{v['sigma_mm']:.2f}" + (" (wall)" if v["n_wall_points"] > 3 else "")
-                                             for k, v in e.items())),
-                              _esc(f"{b['width_mm'].get('x', float('nan')):.2f} × {b['width_mm'].get('y', float('nan')):.2f}"),
-                              _esc(f"face RMS {b['face_rms_mm']:.2f} mm, {b['n_face_points']} pts")])
-    fig_html = "".join(
-        f'<figure><img alt="{_esc(cap)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
-        f'<figcaption>{_esc(cap)} <span class="file">({_esc(name)})</span></figcaption></figure>' for name, png, cap in figs)
-    notes = "".join(f"<li>{_esc(n)}</li>" for n in doc["notes"]) or "<li>none</li>"
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>Jig report — {_esc(hd['jig']['name'])} — {_esc(doc['verdict'])}</title>
-<style>
-body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 82em; color: #222; }}
-table {{ border-collapse: collapse; margin: 0.8em 0; font-size: 0.92em; }}
-th, td {{ border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right; }}
-th {{ background: #eee; }} td:first-child, th:first-child {{ text-align: left; }}
-figure {{ display: inline-block; margin: 0.5em; vertical-align: top; }} figure img {{ max-width: 100%; }}
-figcaption {{ font-size: 0.9em; color: #444; max-width: 50em; }} .file {{ color: #888; }}
-.ok {{ color: #075; font-weight: bold; }} .bad {{ color: #b00; font-weight: bold; }}
-</style></head><body>
-<h1>Test-jig measurement report: <span class="{"ok" if doc["verdict"] == "PASS" else "bad"}">{_esc(doc['verdict'])}</span></h1>
-<p>The same numbers are in <code>report.json</code> (schema {_esc(doc['schema'])}). Uncertainties are expanded (k = 2);
-a feature passes when |measured − nominal| ≤ tolerance (measured − nominal ≤ tolerance for the form errors PF and F);
-the ISO 14253-1 decision also takes the uncertainty into account.</p>
-{_table(("", ""), head_rows)}
-<h2>Features</h2>
-{_table(["feature", "kind", "nominal", "measured", "deviation", "U (k=2)", "tolerance", "unit", "result", "ISO 14253-1",
-         "points", "fit RMS, mm", "note"], feat_rows)}
-<h2>Boss centres (length features)</h2>
-<p>Centre minus nominal and its 1-σ (jig frame x, y, z, mm); edges: outward offset from nominal ± 1-σ, "(wall)" where the
-lit side wall fixes it; measured face size (nominal 30 × 30 mm).</p>
-{_table(["boss", "feature", "centre − nominal, mm", "σ, mm", "edges, mm", "face, mm", "fit"], boss_rows)}
-<h2>Registration</h2>
-{_table(("", ""), reg_rows)}
-<h2>Deviation from the model</h2>
-<p>Range from: {_esc(dv['range_source'])}; incidence from: {_esc(dv['incidence_source'])};
-points farther than {_num(dv['trust_mm'], 1)} mm from the model are left out.</p>
-{_table(("", ""), dev_rows)}
-{bins(dv['by_range'], 'range_lo_m', 'range_hi_m', 'range, m')}
-{bins(dv['by_incidence'], 'incidence_lo_deg', 'incidence_hi_deg', 'incidence, deg')}
-{fig_html}
-<h2>Notes</h2><ul>{notes}</ul>
-</body></html>
-"""
+    dev_rows = [(_DEVIATION_LABELS.get(k, k), num(v, decimals=3, unit="mm" if k.endswith("_mm") else ""))
+                for k, v in dv["summary"].items()]
+    fig_html = Markup("").join(figure(png, cap, file=name) for name, png, cap in figs)
+    notes = Markup("<ul>{}</ul>").format(Markup("").join(Markup("<li>{}</li>").format(n) for n in doc["notes"])
+                                         or Markup("<li>none</li>"))
+    sections = [
+        ("features", "Features", table(
+            ["feature", "kind", "nominal", "measured", "deviation", "U (k=2)", "tolerance", "unit", "result",
+             "ISO 14253-1", "points", "fit RMS, mm", "note"], _feature_rows(doc), align="llrrrrrlllrrw")),
+        ("bosses", "Boss centres (length features)",
+         Markup("<p>Centre minus nominal and its 1-σ (jig frame x, y, z, mm); edges: outward offset from nominal "
+                "± 1-σ, mm, \"(wall)\" where the lit side wall fixes it; measured face size ± 1-σ, mm (nominal "
+                "30 × 30 mm): a size along an axis is measured only when both of its edges are.</p>")
+         + table(["boss", "feature", "centre − nominal, mm", "σ, mm", "edges, mm", "face size, mm", "fit"],
+                 _boss_rows(doc), align="llrrllw")),
+        ("registration", "Registration", kv_table(reg_rows) + Markup("<h3>T_jig_body</h3>")
+         + matrix_table(reg["T_jig_body"], decimals=6,
+                        note="rotation (upper 3 × 3) and translation (last column, m)")),
+        ("deviation", "Deviation from the model",
+         Markup("<p>Range from: {}; incidence from: {}; points farther than {} mm from the model are left out.</p>")
+         .format(dv["range_source"], dv["incidence_source"], num(dv["trust_mm"], decimals=1))
+         + kv_table(dev_rows)
+         + Markup("<h3>By range</h3>") + _bins(dv["by_range"], "range_lo_m", "range_hi_m", "range, m")
+         + Markup("<h3>By incidence angle</h3>")
+         + _bins(dv["by_incidence"], "incidence_lo_deg", "incidence_hi_deg", "incidence, deg")),
+        ("figures", "Figures", fig_html),
+        ("notes", "Notes", notes),
+    ]
+    return page(f"Jig report — {hd['jig']['name']} — {doc['verdict']}", sections,
+                heading=Markup("Test-jig measurement report: {}").format(_verdict(doc)),
+                intro=[Markup("The same numbers are in <code>report.json</code> (schema {}). Uncertainties are "
+                              "expanded (k = 2); a feature passes when |measured − nominal| ≤ tolerance (measured "
+                              "− nominal ≤ tolerance for the form errors PF and F); the ISO 14253-1 decision also "
+                              "takes the uncertainty into account.").format(doc["schema"])],
+                header_table=kv_table(head_rows))
 
 
 #: The files `write_report` writes into its folder (fnmatch patterns), for

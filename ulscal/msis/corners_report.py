@@ -27,7 +27,6 @@ them; with ``--all``, among all its scans, partial ones included. Matplotlib is 
 
 from __future__ import annotations
 
-import html
 import math
 from pathlib import Path
 
@@ -190,50 +189,47 @@ def _wrap(text: str, width: int) -> list[str]:
     return textwrap.wrap(text, width)
 
 
-def corners_html(doc: dict, png_name: str = "corners.png") -> str:
-    """A small self-contained HTML page of the document, showing ``png_name`` beside it."""
-    e = html.escape
+def corners_html(doc: dict, png: bytes | None = None, *, png_name: str = "corners.png") -> str:
+    """A self-contained HTML page of the document (`ulscal.io.report_html`), with the PNG of
+    `save_corners_png` (``png``, its bytes) embedded and named ``png_name`` in its caption."""
+    from ulscal.io.report_html import DASH, Markup, figure, num, page, table
 
-    def num(v, fmt="{:.3f}"):
-        return "–" if v is None else fmt.format(v)
+    def sig_cm(c, i):
+        v = c["covariance"][i][i]
+        return num(None if v is None else math.sqrt(max(v, 0.0)) * 100, decimals=1, why="no covariance")
 
-    rows = "".join(
-        f"<tr><td>{c['revolution']}</td><td>{num(c['time'], '{:.2f}')}</td><td>{num(c['x'])}</td><td>{num(c['y'])}</td>"
-        f"<td>{num(math.sqrt(max(c['covariance'][0][0] or 0, 0)) * 100, '{:.1f}')} / "
-        f"{num(math.sqrt(max(c['covariance'][1][1] or 0, 0)) * 100, '{:.1f}')}</td>"
-        f"<td>{num(c['angle_deg'], '{:.1f}')}</td><td>{num(c['orientation_deg'], '{:.1f}')}</td><td>{e(c['kind'])}</td>"
-        f"<td>{c['support']}</td><td>{num(c['score'], '{:.2f}')}</td><td>{c['landmark']}</td></tr>"
-        for c in doc["corners"]) or '<tr><td colspan="11">no corners</td></tr>'
-    scans = "".join(
-        f"<tr><td>{s['revolution']}</td><td>{s['beams'][0]}–{s['beams'][1] - 1}</td><td>{s['returns']}</td>"
-        f"<td>{s['points']}</td><td>{s['corners']}</td><td>{e(s['why'] or '')}</td>"
-        f"<td>{e(s['segmentation'].get('why', ''))}</td></tr>" for s in doc["scans"])
-    lms = "".join(
-        f"<tr><td>{i}</td><td>{num(l['x'])}</td><td>{num(l['y'])}</td><td>{num(l['angle_deg'], '{:.1f}')}</td>"
-        f"<td>{l['n_seen']}</td><td>{', '.join(map(str, l['revolutions']))}</td></tr>"
-        for i, l in enumerate(doc["map"]["landmarks"])) or '<tr><td colspan="6">none</td></tr>'
+    def val(v, decimals):                # corners_document turned a non-finite value into None
+        return num(v, decimals=decimals, why="no finite value")
+
+    corners = [(c["revolution"], val(c["time"], 2), val(c["x"], 3), val(c["y"], 3),
+                f"{sig_cm(c, 0)} / {sig_cm(c, 1)}", val(c["angle_deg"], 1), val(c["orientation_deg"], 1), c["kind"],
+                c["support"], val(c["score"], 2), c["landmark"]) for c in doc["corners"]]
+    lms = [(i, val(lm["x"], 3), val(lm["y"], 3), val(lm["angle_deg"], 1), lm["n_seen"],
+            ", ".join(map(str, lm["revolutions"]))) for i, lm in enumerate(doc["map"]["landmarks"])]
+    scans = [(sc["revolution"], f"{sc['beams'][0]}–{sc['beams'][1] - 1}", sc["returns"], sc["points"], sc["corners"],
+              sc["why"] or "", sc["segmentation"].get("why", "")) for sc in doc["scans"]]
     rep = doc.get("repeatability", {})
     frac = rep.get("fraction")
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>MSIS corners: {e(Path(doc.get('recording') or '').name)}</title>
-<style>body{{font-family:sans-serif;margin:1.5em;max-width:1400px}} table{{border-collapse:collapse;margin:0.6em 0}}
-td,th{{border:1px solid #bbb;padding:2px 6px;font-size:13px;vertical-align:top}} th{{background:#eee}}
-img{{max-width:100%;border:1px solid #ccc}} .small{{font-size:12px;color:#444}}</style></head><body>
-<h1>Corners of {e(doc.get('recording') or 'a recording')}</h1>
-<p>Preset <b>{e(str(doc['preset']))}</b>; {doc['revolutions']} {'revolution' if doc['revolutions'] == 1 else 'revolutions'}
-({e(doc['mode'])} scan); frame <b>{e(doc['frame'])}</b>{' (static vehicle: no poses given)' if doc['static'] else ''};
-{len(doc['corners'])} corners, {len(doc['map']['landmarks'])} landmarks;
-repeatability: {rep.get('found_in_an_earlier_scan', 0)} of {rep.get('corners_after_the_first_scan', 0)} corners after the first
-revolution were found in an earlier one{'' if frac is None else f' ({100 * frac:.0f} %)'}.</p>
-<img src="{e(png_name)}" alt="acoustic images with segmented points, walls and corners">
-<h2>Corners</h2>
-<table><tr><th>rev.</th><th>time (s)</th><th>x (m)</th><th>y (m)</th><th>σx / σy (cm)</th><th>angle (°)</th>
-<th>orientation (°)</th><th>kind</th><th>support</th><th>score</th><th>landmark</th></tr>{rows}</table>
-<h2>Landmarks (corners matched across revolutions)</h2>
-<table><tr><th>#</th><th>x (m)</th><th>y (m)</th><th>angle (°)</th><th>seen</th><th>revolutions</th></tr>{lms}</table>
-<h2>Revolutions</h2>
-<table><tr><th>rev.</th><th>beams</th><th>returns</th><th>points</th><th>corners</th><th>why none</th>
-<th>segmentation</th></tr>{scans}</table>
-<p class="small">Method and parameters: docs/msis_corners.md. Written by ulscal msis corners.</p>
-</body></html>
-"""
+    n_rev = doc["revolutions"]
+    intro = Markup("Preset <b>{}</b>; {} {} ({} scan); frame <b>{}</b>{}; {} corners, {} landmarks; repeatability: "
+                   "{} of {} corners after the first revolution were found in an earlier one{}.").format(
+        doc["preset"], n_rev, "revolution" if n_rev == 1 else "revolutions", doc["mode"], doc["frame"],
+        " (static vehicle: no poses given)" if doc["static"] else "", len(doc["corners"]),
+        len(doc["map"]["landmarks"]), rep.get("found_in_an_earlier_scan", 0),
+        rep.get("corners_after_the_first_scan", 0), "" if frac is None else f" ({100 * frac:.0f} %)")
+    fig = (figure(png, "Acoustic images with the segmented points, the walls fitted and the corners with their 95 % "
+                       "ellipses.", file=png_name) if png is not None else Markup("<p>No image was made.</p>"))
+    sections = [
+        ("image", "Acoustic images", fig),
+        ("corners", "Corners", table(("rev.", "time (s)", "x (m)", "y (m)", "σx / σy (cm)", "angle (°)",
+                                      "orientation (°)", "kind", "support", "score", "landmark"),
+                                     corners or [("no corners",) + (DASH,) * 10], align="rrrrrrrlrrr")),
+        ("landmarks", "Landmarks (corners matched across revolutions)",
+         table(("#", "x (m)", "y (m)", "angle (°)", "seen", "revolutions"), lms or [("none",) + (DASH,) * 5],
+               align="rrrrrl")),
+        ("revolutions", "Revolutions", table(("rev.", "beams", "returns", "points", "corners", "why none",
+                                               "segmentation"), scans, align="rrrrrww")),
+    ]
+    recording = doc.get("recording") or ""
+    return page(f"MSIS corners: {Path(recording).name}", sections, heading=f"Corners of {recording or 'a recording'}",
+                intro=[intro], footer="Method and parameters: docs/msis_corners.md. Written by ulscal msis corners.")
