@@ -31,6 +31,11 @@ imports of ulscal packages in this file); ``tests/test_public_api.py`` checks th
 resolves.
 """
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
 __version__ = "0.1.0"
 
 #: Public name → (module that defines it, attribute there), by stage (docs/api.md).
@@ -96,7 +101,7 @@ _LAZY: dict[str, tuple[str, str]] = {
 __all__ = ["__version__", "data_dir", *_LAZY]
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> object:
     """Import the module of a public name on first use (the table ``_LAZY``; see the module docstring)."""
     try:
         module_name, attr = _LAZY[name]
@@ -109,11 +114,11 @@ def __getattr__(name: str):
     return value
 
 
-def __dir__():
+def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
 
-def data_dir(name: str):
+def data_dir(name: str) -> "Path":
     """The folder of the built-in data set ``name`` (``"jig_models"``, ``"devices"``), a `pathlib.Path`.
 
     Every loader of built-in data finds its folder here. An installed wheel carries the data as

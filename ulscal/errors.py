@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
 
 __all__ = [
     "UlscalError",
@@ -45,7 +50,7 @@ class NotConvergedError(UlscalError, RuntimeError):
 
 
 @contextlib.contextmanager
-def document_errors(source, error: type[Exception]):
+def document_errors(source: object, error: type[Exception]) -> Iterator[None]:
     """Turn what reading a JSON document ``source`` raises into ``error`` with ``source`` in its message.
 
     A `KeyError` becomes ``error("<source>: missing field '<key>'")``; a `TypeError` or
@@ -62,7 +67,7 @@ def document_errors(source, error: type[Exception]):
         raise error(f"{source}: {e}") from None
 
 
-def read_json_object(path, error: type[Exception], what: str = "JSON file") -> dict:
+def read_json_object(path: StrPath, error: type[Exception], what: str = "JSON file") -> dict[str, Any]:
     """The JSON object in the file ``path``; every way reading it can fail is ``error`` naming the
     file: unreadable, not UTF-8, not valid JSON, nested too deeply to parse, not an object.
 

@@ -62,14 +62,25 @@ import hashlib
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
 from ulscal.calib.errors import CalibrationFileError, SerialNumberMismatch
 from ulscal.camera.pinhole import CameraModel
 from ulscal.io.files import atomic_write_bytes, atomic_write_text, to_plain
+
+if TYPE_CHECKING:
+    from collections.abc import Collection, Iterable, Mapping
+
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
+
+    from ulscal.calib.intrinsics import IntrinsicsResult
+    from ulscal.scanner.device import DeviceProfile, PortSpec
 
 __all__ = [
     "SCHEMA",
@@ -101,23 +112,26 @@ class Calibration:
     `read_calibration`. ``doc`` is the plain JSON-able dict; equality compares documents.
     """
 
-    doc: dict
+    doc: dict[str, Any]
 
-    def __eq__(self, other) -> bool:
+    def __eq__(self, other: object) -> bool:
         return isinstance(other, Calibration) and self.doc == other.doc
 
     @property
     def serial_number(self) -> str:
-        return self.doc["device"]["serial_number"]
+        sn: str = self.doc["device"]["serial_number"]
+        return sn
 
     @property
-    def device_name(self):
-        return self.doc["device"].get("name")
+    def device_name(self) -> str | None:
+        name: str | None = self.doc["device"].get("name")
+        return name
 
     @property
-    def checksum(self):
+    def checksum(self) -> str | None:
         c = self.doc.get("checksum")
-        return c["value"] if isinstance(c, dict) else None
+        value: str | None = c["value"] if isinstance(c, dict) else None
+        return value
 
     @property
     def camera(self) -> CameraModel:
@@ -127,7 +141,7 @@ class Calibration:
                            i["cy_px"], tuple(i["dist"]))
 
     @property
-    def intrinsics_sigma(self) -> dict:
+    def intrinsics_sigma(self) -> dict[str, Any]:
         """``{"fx_px": σ, …, "k1": σ, …}``: standard deviations of the intrinsics."""
         i = self.doc["intrinsics"]
         s = i["sigma"]
@@ -135,7 +149,7 @@ class Calibration:
         out.update(zip(i["dist_names"], s["dist"]))
         return out
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(self.doc)
 
 
@@ -143,8 +157,10 @@ class Calibration:
 _plain = to_plain
 
 
-def make_provenance(*, images_used=(), images_rejected=None, figures=None, target=None, command_line=None,
-                    outlier_rule=None, notes=()) -> dict:
+def make_provenance(*, images_used: Iterable[str] = (), images_rejected: Mapping[str, str] | None = None,
+                    figures: Mapping[str, float | None] | None = None, target: dict[str, Any] | None = None,
+                    command_line: Iterable[str] | None = None, outlier_rule: str | None = None,
+                    notes: Iterable[str] = ()) -> dict[str, Any]:
     """The provenance block: software and library versions, UTC time, host, inputs, figures."""
     import datetime
     import platform
@@ -154,7 +170,7 @@ def make_provenance(*, images_used=(), images_rejected=None, figures=None, targe
 
     from ulscal import __version__
 
-    return _plain({
+    prov: dict[str, Any] = _plain({
         "software": "ulscal",
         "software_version": __version__,
         "created_utc": datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat()
@@ -170,9 +186,10 @@ def make_provenance(*, images_used=(), images_rejected=None, figures=None, targe
         "outlier_rule": outlier_rule,
         "notes": list(notes),
     })
+    return prov
 
 
-def device_sections(device) -> dict:
+def device_sections(device: DeviceProfile) -> dict[str, Any]:
     """Sections taken from a `DeviceProfile`: laser (fan, window), camera port, T_head_cam, head
     axis and zero offset, stepper constants — each with ``source = "device_profile:<name> (design)"``.
 
@@ -182,7 +199,7 @@ def device_sections(device) -> dict:
     sections they measure."""
     src = f"device_profile:{device.name} (design)"
 
-    def port(p, with_source=True):
+    def port(p: PortSpec, with_source: bool = True) -> dict[str, Any]:
         d = {"normal_head": p.normal_head, "distance_m": p.distance_m,
              "layers": [{"thickness_m": t, "material": m} for t, m in p.layers]}
         if with_source:
@@ -190,7 +207,7 @@ def device_sections(device) -> dict:
         return d
 
     L, h = device.laser, device.head
-    return _plain({
+    sections: dict[str, Any] = _plain({
         "laser": {"source": src, "wavelength_nm": L.wavelength_nm, "fan_angle_air_deg": L.fan_angle_air_deg,
                   "T_head_laser": device.T_head_laser_design, "window": port(L.window, with_source=False)},
         "camera_port": port(device.camera_port),
@@ -202,11 +219,13 @@ def device_sections(device) -> dict:
                     "microsteps": h.microsteps, "step_deg": h.step_deg, "backlash_arcmin": 0.0,
                     "sector_deg": list(h.sector_deg), "max_steps_per_s": h.max_steps_per_s},
     })
+    return sections
 
 
-def calibration_from_intrinsics(result, *, serial_number: str, device_name: str | None = None, device=None,
-                                target: dict | None = None, images_rejected: dict | None = None,
-                                command_line=None, laser_plane: dict | None = None) -> Calibration:
+def calibration_from_intrinsics(result: IntrinsicsResult, *, serial_number: str, device_name: str | None = None,
+                                device: DeviceProfile | None = None, target: dict[str, Any] | None = None,
+                                images_rejected: dict[str, Any] | None = None,
+                                command_line: Iterable[str] | None = None, laser_plane: dict[str, Any] | None = None) -> Calibration:
     """Build a calibration document from an `IntrinsicsResult`.
 
     Parameters
@@ -276,17 +295,22 @@ def calibration_from_intrinsics(result, *, serial_number: str, device_name: str 
 
 
 # =============================================================================== validation
+#: A schema check: ``check(value, json_path)``, violations go to its `_V` (what it returns is ignored).
+_Check = Callable[[Any, str], object]
+
+
 class _V:
     """Collects schema violations with their JSON paths."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.errors: list[str] = []
 
     def err(self, path: str, msg: str) -> None:
         self.errors.append(f"{path}: {msg}")
 
     # ---- leaves
-    def obj(self, d, path, required: dict, optional: dict = (), open_: bool = False):
+    def obj(self, d: Any, path: str, required: Mapping[str, _Check], optional: Mapping[str, _Check] | tuple[()] = (),
+            open_: bool = False) -> None:
         """Check an object: required and optional keys → checker(value, path); unknown keys refused."""
         if not isinstance(d, dict):
             self.err(path, f"must be an object; got {type(d).__name__}")
@@ -305,8 +329,9 @@ class _V:
                 if k not in known:
                     self.err(f"{path}.{k}", f"unknown key (known: {', '.join(sorted(known))})")
 
-    def num(self, lo=None, hi=None, lo_open=False, nullable=False):
-        def chk(v, path):
+    def num(self, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+            nullable: bool = False) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if v is None and nullable:
                 return
             if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -321,16 +346,17 @@ class _V:
                 self.err(path, f"must be ≤ {hi}; got {v}")
         return chk
 
-    def int_(self, lo=None):
-        def chk(v, path):
+    def int_(self, lo: int | None = None) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if isinstance(v, bool) or not isinstance(v, int):
                 self.err(path, f"must be an integer; got {json.dumps(v)[:40]}")
             elif lo is not None and v < lo:
                 self.err(path, f"must be ≥ {lo}; got {v}")
         return chk
 
-    def str_(self, nonempty=False, nullable=False, choices=None, pattern=None):
-        def chk(v, path):
+    def str_(self, nonempty: bool = False, nullable: bool = False, choices: Collection[str] | None = None,
+             pattern: str | None = None) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if v is None and nullable:
                 return
             if not isinstance(v, str):
@@ -343,10 +369,10 @@ class _V:
                 self.err(path, f"has the wrong format; got {v!r}")
         return chk
 
-    def vec(self, n, unit=False, elem=None):
+    def vec(self, n: int | None, unit: bool = False, elem: _Check | None = None) -> _Check:
         elem = elem or self.num()
 
-        def chk(v, path):
+        def chk(v: Any, path: str) -> None:
             if not isinstance(v, list) or (n is not None and len(v) != n):
                 self.err(path, f"must be a list of {n if n is not None else 'some'} numbers; got "
                                f"{json.dumps(v)[:60]}")
@@ -360,8 +386,8 @@ class _V:
                     self.err(path, f"must be a unit vector; its norm is {nrm:.9g}")
         return chk
 
-    def pose(self):
-        def chk(v, path):
+    def pose(self) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if (not isinstance(v, list) or len(v) != 4
                     or not all(isinstance(r, list) and len(r) == 4 for r in v)):
                 self.err(path, "must be a 4×4 matrix (list of 4 rows of 4 numbers)")
@@ -380,8 +406,8 @@ class _V:
                 self.err(path, "its 3×3 part is not a rotation matrix (to 1e-9)")
         return chk
 
-    def list_of(self, elem):
-        def chk(v, path):
+    def list_of(self, elem: _Check) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if not isinstance(v, list):
                 self.err(path, "must be a list")
                 return
@@ -389,14 +415,14 @@ class _V:
                 elem(x, f"{path}[{i}]")
         return chk
 
-    def any_json(self, nullable=True):
-        def chk(v, path):
+    def any_json(self, nullable: bool = True) -> _Check:
+        def chk(v: Any, path: str) -> None:
             if v is None and not nullable:
                 self.err(path, "must not be null")
         return chk
 
 
-def _check_intrinsics(v: _V, d, path: str) -> None:
+def _check_intrinsics(v: _V, d: Any, path: str) -> None:
     """The ``intrinsics`` section: its keys and types, the distortion terms consistent with the
     model, then `_check_plausible_intrinsics` (violations go to ``v``)."""
     num, int_, str_, vec = v.num, v.int_, v.str_, v.vec
@@ -426,7 +452,7 @@ def _check_intrinsics(v: _V, d, path: str) -> None:
     _check_plausible_intrinsics(v, d, path)
 
 
-def _check_plausible_intrinsics(v: _V, d: dict, path: str) -> None:
+def _check_plausible_intrinsics(v: _V, d: dict[str, Any], path: str) -> None:
     """Physical plausibility (schema-valid numbers can still describe no camera, and make the
     ray tracer search without end): a field of view between 1° and 170°, square-ish pixels,
     the principal point near the image, finite distortion of sane size."""
@@ -451,7 +477,7 @@ def _check_plausible_intrinsics(v: _V, d: dict, path: str) -> None:
                               "describes no lens")
 
 
-def _check_port(v: _V, d, path: str) -> None:
+def _check_port(v: _V, d: Any, path: str) -> None:
     """A flat port (``camera_port``, ``laser.window``): normal, distance, layers."""
     v.obj(d, path, {"normal_head": v.vec(3, unit=True), "distance_m": v.num(0),
                     "layers": v.list_of(lambda L, p: v.obj(L, p, {"thickness_m": v.num(0, lo_open=True),
@@ -459,7 +485,7 @@ def _check_port(v: _V, d, path: str) -> None:
           {"source": v.str_(nonempty=True)})
 
 
-def _check_provenance(v: _V, d, path: str) -> None:
+def _check_provenance(v: _V, d: Any, path: str) -> None:
     """The ``provenance`` section (open: further keys are allowed)."""
     num, str_ = v.num, v.str_
     v.obj(d, path, {
@@ -475,7 +501,7 @@ def _check_provenance(v: _V, d, path: str) -> None:
         "outlier_rule": str_(nullable=True), "notes": v.list_of(str_())}, open_=True)
 
 
-def validate_calibration(doc, *, require_checksum: bool = True) -> None:
+def validate_calibration(doc: object, *, require_checksum: bool = True) -> None:
     """Check a calibration document against schema ``ulscal.calibration/1``.
 
     Raises
@@ -494,14 +520,14 @@ def validate_calibration(doc, *, require_checksum: bool = True) -> None:
     v = _V()
     num, int_, str_, vec, pose = v.num, v.int_, v.str_, v.vec, v.pose
 
-    src = {"source": str_(nonempty=True)}
-    required = {
+    src: dict[str, _Check] = {"source": str_(nonempty=True)}
+    required: dict[str, _Check] = {
         "schema": lambda x, p: None,
         "device": lambda d, p: v.obj(d, p, {"serial_number": str_(nonempty=True), "name": str_(nullable=True)}),
         "intrinsics": lambda d, p: _check_intrinsics(v, d, p),
         "provenance": lambda d, p: _check_provenance(v, d, p),
     }
-    optional = {
+    optional: dict[str, _Check] = {
         "laser_plane": lambda d, p: v.obj(d, p, {
             "frame": str_(choices=("cam",)), "normal": vec(3, unit=True), "offset_m": num(),
             "sigma_normal_rad": num(0), "sigma_offset_m": num(0)}, {"rms_m": num(0), "n_points": int_(0)}),
@@ -532,7 +558,7 @@ def validate_calibration(doc, *, require_checksum: bool = True) -> None:
 
 
 # =============================================================================== checksum, I/O
-def _canonical_bytes(doc: dict) -> bytes:
+def _canonical_bytes(doc: dict[str, Any]) -> bytes:
     body = {k: v for k, v in doc.items() if k != "checksum"}
     try:
         return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
@@ -541,7 +567,7 @@ def _canonical_bytes(doc: dict) -> bytes:
         raise CalibrationFileError(f"calibration is not serialisable as strict JSON: {e}") from None
 
 
-def canonical_checksum(doc: dict) -> str:
+def canonical_checksum(doc: dict[str, Any]) -> str:
     """SHA-256 (hex) of the canonical serialisation of ``doc`` without its ``checksum`` key."""
     return hashlib.sha256(_canonical_bytes(doc)).hexdigest()
 
@@ -549,7 +575,7 @@ def canonical_checksum(doc: dict) -> str:
 _atomic_write_bytes = atomic_write_bytes
 
 
-def write_calibration(path, cal) -> Calibration:
+def write_calibration(path: StrPath, cal: Calibration | dict[str, Any]) -> Calibration:
     """Validate, checksum and write a calibration atomically (temp file + ``os.replace``).
 
     Parameters
@@ -576,15 +602,15 @@ def write_calibration(path, cal) -> Calibration:
     return Calibration(doc)
 
 
-def _dumps_pretty(obj, indent: int = 0) -> str:
+def _dumps_pretty(obj: Any, indent: int = 0) -> str:
     """JSON text with objects one key per line and lists of numbers (and rows of matrices) on one
     line each — readable 4×4 transforms; strict JSON (no NaN)."""
     pad = "  " * indent
 
-    def scalar(x):
+    def scalar(x: Any) -> str:
         return json.dumps(x, ensure_ascii=False, allow_nan=False)
 
-    def is_scalar(x):
+    def is_scalar(x: object) -> bool:
         return not isinstance(x, (dict, list))
 
     if isinstance(obj, dict):
@@ -602,8 +628,8 @@ def _dumps_pretty(obj, indent: int = 0) -> str:
     return scalar(obj)
 
 
-def _no_duplicates(pairs):
-    out = {}
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     for k, val in pairs:
         if k in out:
             raise CalibrationFileError(f"duplicate key {k!r} in the JSON: the file was edited by hand; restore it")
@@ -611,11 +637,11 @@ def _no_duplicates(pairs):
     return out
 
 
-def _no_constants(name):
+def _no_constants(name: str) -> NoReturn:
     raise CalibrationFileError(f"{name} is not a valid number in a calibration file")
 
 
-def read_calibration(path, *, expect_serial: str | None = None) -> Calibration:
+def read_calibration(path: StrPath, *, expect_serial: str | None = None) -> Calibration:
     """Read and verify a calibration file.
 
     Checks, in order: the file is JSON (strict: no NaN, no duplicate keys), the schema and every
@@ -667,7 +693,7 @@ def read_calibration(path, *, expect_serial: str | None = None) -> Calibration:
 
 
 # =============================================================================== exports
-def _as_calibration(cal) -> Calibration:
+def _as_calibration(cal: Calibration | dict[str, Any]) -> Calibration:
     if isinstance(cal, Calibration):
         return cal
     if isinstance(cal, dict):
@@ -676,7 +702,7 @@ def _as_calibration(cal) -> Calibration:
     raise TypeError(f"expected a Calibration or its dict; got {type(cal).__name__}")
 
 
-def export_opencv_yaml(path, cal) -> Path:
+def export_opencv_yaml(path: StrPath, cal: Calibration | dict[str, Any]) -> Path:
     """Write the intrinsics as OpenCV FileStorage YAML (with ``cv2.FileStorage``), atomically.
 
     Nodes: ``image_width``, ``image_height`` (int), ``camera_matrix`` (3×3 double),
@@ -724,12 +750,12 @@ def _yaml_float(x: float) -> str:
     return s
 
 
-def _yaml_matrix(name: str, rows: int, cols: int, data) -> str:
+def _yaml_matrix(name: str, rows: int, cols: int, data: ArrayLike) -> str:
     vals = ", ".join(_yaml_float(v) for v in np.asarray(data, dtype=float).ravel())
     return f"{name}:\n  rows: {rows}\n  cols: {cols}\n  data: [{vals}]\n"
 
 
-def export_ros_camera_info(path, cal, *, camera_name: str | None = None) -> Path:
+def export_ros_camera_info(path: StrPath, cal: Calibration | dict[str, Any], *, camera_name: str | None = None) -> Path:
     """Write ROS ``camera_info`` YAML (camera_calibration_parsers format), atomically.
 
     ``distortion_model`` is ``plumb_bob`` for 5 coefficients and ``rational_polynomial`` for 8.

@@ -32,11 +32,17 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.calib.errors import CalibrationError
 from ulscal.errors import read_json_object
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from _typeshed import StrPath
 
 __all__ = ["Thresholds", "StationResult", "run_station", "rig_pose_from_image", "rig_slides_m",
            "STATION_SCHEMA", "DEFAULT_RIG_STOPS", "DEFAULT_RIG_SLIDES_M", "station_report_files"]
@@ -49,7 +55,7 @@ STATION_SCHEMA = "ulscal.station/1"
 DEFAULT_RIG_STOPS = 21
 
 
-def rig_slides_m(n_stops: int = DEFAULT_RIG_STOPS, half_range_m: float = 0.025) -> tuple:
+def rig_slides_m(n_stops: int = DEFAULT_RIG_STOPS, half_range_m: float = 0.025) -> tuple[float, ...]:
     """Slide positions of ``n_stops`` rig stops: home (0) first, the others spread evenly over
     ``±half_range_m`` (21 stops: 2.5 mm apart)."""
     n = int(n_stops)
@@ -81,7 +87,7 @@ class Thresholds:
     backlash_arcmin_max: float = 20.0
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Thresholds":
+    def from_dict(cls, d: dict[str, Any]) -> "Thresholds":
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise CalibrationError(f"unknown threshold(s) {sorted(unknown)}; known: {sorted(cls.__dataclass_fields__)}")
@@ -91,9 +97,9 @@ class Thresholds:
 @dataclass
 class StationResult:
     calibration: object
-    checks: list = field(default_factory=list)
+    checks: list[Any] = field(default_factory=list)
     passed: bool = False
-    figures: dict = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict)
     report_dir: Path | None = None
     seconds: float = 0.0
 
@@ -195,7 +201,7 @@ def _station_inputs(images: Path, device: str, rig: str | None):
     return meta, dev, rig_model, target
 
 
-def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, checks: list, thresholds: Thresholds):
+def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, checks: list[Any], thresholds: Thresholds):
     """Step 1: the intrinsics from the board views and the rig's home view, with their checks.
 
     A first calibration on the distinct board views (copies of one pose are one view) gives the
@@ -251,7 +257,7 @@ def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, ch
     return det, rej, intr, home
 
 
-def _station_laser_plane(images: Path, meta: dict, rig_model, home: _RigHome, intr, checks: list,
+def _station_laser_plane(images: Path, meta: dict[str, Any], rig_model, home: _RigHome, intr, checks: list[Any],
                          thresholds: Thresholds):
     """Steps 2 and 3: the camera pose in the rig (hence ``T_head_cam``), then the laser plane from
     every rig stop (the first is the mounting position), with their checks.
@@ -292,7 +298,7 @@ def _station_laser_plane(images: Path, meta: dict, rig_model, home: _RigHome, in
     return pose, T_head_cam, lp
 
 
-def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list, thresholds: Thresholds):
+def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list[Any], thresholds: Thresholds):
     """Step 4: the head geometry from the head scan (through the camera port, in air), with its
     checks; None without a ``head_scan`` in ``station.json``. A frame whose board is not found
     goes in as not found (`calibrate_head` lists it as rejected)."""
@@ -322,8 +328,8 @@ def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list, t
     return head_res
 
 
-def _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial: str, target, rejected: dict, command_line,
-                      checks: list):
+def _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial: str, target, rejected: dict[str, Any], command_line,
+                      checks: list[Any]):
     """Step 5: the calibration document of the station run, with its verdict (not yet validated).
 
     Returns
@@ -364,9 +370,10 @@ def _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial: str, ta
 
 
 # ----------------------------------------------------------------------------- the station
-def run_station(images_dir, out_path, *, device: str, rig: str | None = None, report_dir=None,
+def run_station(images_dir: StrPath, out_path: StrPath, *, device: str, rig: str | None = None,
+                report_dir: StrPath | None = None,
                 thresholds: Thresholds | None = None, serial: str | None = None, progress: bool = True,
-                command_line=None) -> StationResult:
+                command_line: Sequence[str] | None = None) -> StationResult:
     """Run the whole station (see the module docstring); returns the result with the verdict.
 
     Raises
@@ -381,7 +388,7 @@ def run_station(images_dir, out_path, *, device: str, rig: str | None = None, re
     images = Path(images_dir)
     meta, dev, rig_model, target = _station_inputs(images, device, rig)
     serial = serial or meta.get("serial_number") or dev.serial_number
-    checks: list = []
+    checks: list[Any] = []
     det, rej, intr, home = _station_intrinsics(images, target, rig_model, dev, progress, checks, thresholds)
     pose, T_head_cam, lp = _station_laser_plane(images, meta, rig_model, home, intr, checks, thresholds)
     head_res = _station_head(images, meta.get("head_scan"), dev, T_head_cam, intr.camera, checks, thresholds)

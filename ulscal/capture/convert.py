@@ -16,11 +16,24 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 from ulscal.capture.errors import ConvertWarning
 from ulscal.io.cloud_meta import cloud_meta_doc, cloud_meta_path, cloud_meta_text
 from ulscal.io.clouds import CLOUD_FORMATS
 from ulscal.io.files import refuse_overwriting_inputs
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Iterator, Sequence
+
+    import numpy as np
+    from _typeshed import StrPath
+
+    from ulscal.calib.calfile import Calibration
+    from ulscal.capture.rawfile import CaptureHeader, CaptureSummary
+    from ulscal.optics.water import Water
+    from ulscal.protocol.profile import ProfileRecord
+    from ulscal.scanner.assemble import Cloud, ScannerModel
 
 __all__ = ["convert", "convert_capture", "convert_scan", "refuse_overwriting_convert_inputs", "check_cloud_path",
            "ConvertWarning", "CLOUD_SUFFIXES"]
@@ -29,7 +42,8 @@ __all__ = ["convert", "convert_capture", "convert_scan", "refuse_overwriting_con
 CLOUD_SUFFIXES = CLOUD_FORMATS
 
 
-def refuse_overwriting_convert_inputs(out_path, inputs, *, option: str = "--out") -> None:
+def refuse_overwriting_convert_inputs(out_path: StrPath, inputs: Iterable[tuple[str, StrPath]], *,
+                                      option: str = "--out") -> None:
     """Refuse (`ulscal.io.files.OverwritesInputError`) a cloud ``out_path`` — or its
     ``.meta.json`` sidecar — that is one of the ``inputs`` ((label, path) pairs): the capture,
     the scan folder's files, the calibration file."""
@@ -39,7 +53,7 @@ def refuse_overwriting_convert_inputs(out_path, inputs, *, option: str = "--out"
                               inputs, hint=f"give {option} another file name")
 
 
-def check_cloud_path(out_path) -> Path:
+def check_cloud_path(out_path: StrPath) -> Path:
     """``out_path`` as a Path if its suffix is a cloud format (`CLOUD_SUFFIXES`), else
     `ulscal.io.clouds.CloudFormatError` (checked before any work)."""
     from ulscal.io.clouds import CloudFormatError
@@ -50,10 +64,10 @@ def check_cloud_path(out_path) -> Path:
     return out
 
 
-def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | None = None,
+def convert_capture(capture_path: StrPath, cal_path: StrPath, out_path: StrPath, *, temperature_c: float | None = None,
                     salinity_psu: float | None = None, allow_other_calibration: bool = False,
                     chunk_profiles: int = 256, compensate_backlash: bool = True, blur_correction: bool = True,
-                    progress: bool = True, cloud_options: dict | None = None) -> dict:
+                    progress: bool = True, cloud_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Convert a raw capture (``.ulsraw``) to a cloud file, in chunks of profiles.
 
     Memory stays flat while reading and triangulating (one chunk of profiles at a time); only
@@ -126,9 +140,9 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     refuse_overwriting_convert_inputs(out, [("the input capture", src), ("the calibration file --cal", cal_path)])
     header = read_header(src)
     cal, calibration_note = _capture_calibration(src, cal_path, header, allow_other_calibration)
-    notes = []
+    notes: list[str] = []
 
-    def note(msg):
+    def note(msg: str) -> None:
         notes.append(msg)
         warnings.warn(msg, ConvertWarning, stacklevel=3)
 
@@ -170,7 +184,8 @@ def convert_capture(capture_path, cal_path, out_path, *, temperature_c: float | 
     }
 
 
-def _capture_calibration(src: Path, cal_path, header, allow_other_calibration: bool):
+def _capture_calibration(src: Path, cal_path: StrPath, header: CaptureHeader,
+                         allow_other_calibration: bool) -> tuple[Calibration, str | None]:
     """Read the calibration ``cal_path`` for the capture ``src`` and check it against the
     capture's ``header`` (`ulscal.capture.rawfile.CaptureHeader`): the device's serial number
     and the calibration checksum recorded at capture time.
@@ -211,7 +226,8 @@ def _capture_calibration(src: Path, cal_path, header, allow_other_calibration: b
     return cal, None
 
 
-def _scanner_model(cal, header, temperature_c, salinity_psu):
+def _scanner_model(cal: Calibration, header: CaptureHeader, temperature_c: float | None,
+                   salinity_psu: float | None) -> tuple[Water, float, ScannerModel]:
     """The water of the conversion (°C, PSU; the capture ``header``'s where not given), its
     refractive index at the laser's wavelength and the `ScannerModel` of ``cal`` in it."""
     from ulscal.optics.water import Water
@@ -223,8 +239,9 @@ def _scanner_model(cal, header, temperature_c, salinity_psu):
     return water, n_water, ScannerModel.from_calibration(cal, n_water)
 
 
-def _triangulate_capture(src: Path, header, model, chunk_profiles: int, *, compensate_backlash: bool,
-                         blur_correction: bool, progress: bool, t_start: float):
+def _triangulate_capture(src: Path, header: CaptureHeader, model: ScannerModel, chunk_profiles: int, *,
+                         compensate_backlash: bool, blur_correction: bool, progress: bool, t_start: float
+                         ) -> tuple[list[dict[str, np.ndarray]], int, int, float, float, CaptureSummary]:
     """Read the capture ``src`` ``chunk_profiles`` profiles at a time and triangulate each chunk
     (`ulscal.scanner.assemble.assemble_scan`), with a tqdm bar (rate since ``t_start``, s).
 
@@ -246,14 +263,14 @@ def _triangulate_capture(src: Path, header, model, chunk_profiles: int, *, compe
     from ulscal.capture.rawfile import iter_profiles
     from ulscal.scanner.assemble import assemble_scan
 
-    parts = []                          # one dict of per-point arrays per chunk: the output cloud
+    parts: list[dict[str, np.ndarray]] = []  # one dict of per-point arrays per chunk: the output cloud
     t_read = t_tri = 0.0
     n_prof = n_pts = 0
     stream = iter_profiles(src, chunk_profiles=chunk_profiles)
     bar = tqdm(total=header.plan.n_profiles or None, unit="profile", desc="converting", disable=not progress,
                file=sys.stderr)
     try:
-        it = iter(stream)
+        it = cast("Iterator[list[ProfileRecord]]", iter(stream))  # chunk_profiles given: lists of records
         while True:
             ta = time.perf_counter()
             chunk = next(it, None)
@@ -277,7 +294,7 @@ def _triangulate_capture(src: Path, header, model, chunk_profiles: int, *, compe
     return parts, n_prof, n_pts, t_read, t_tri, stream.summary
 
 
-def _chunk_points(chunk, cloud):
+def _chunk_points(chunk: Sequence[ProfileRecord], cloud: Cloud) -> dict[str, np.ndarray] | None:
     """The per-point arrays of one chunk's ``cloud`` (`assemble_scan` of the profile records
     ``chunk``), or None when it has no point.
 
@@ -300,8 +317,9 @@ def _chunk_points(chunk, cloud):
             "row_px": cloud.row_px, "quality": np.concatenate([rec.quality for rec in chunk])[flat]}
 
 
-def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_psu=None, blur_correction=True,
-                 progress=True, cloud_options: dict | None = None) -> int:
+def convert_scan(scan_dir: StrPath, cal_path: StrPath, out_path: StrPath, *, temperature_c: float | None = None,
+                 salinity_psu: float | None = None, blur_correction: bool = True, progress: bool = True,
+                 cloud_options: dict[str, Any] | None = None) -> int:
     """Convert a scan folder written by ``ulscal sim scan`` (``manifest.json`` + frames) to a
     cloud file and its ``<out>.meta.json``.
 
@@ -416,9 +434,9 @@ def convert_scan(scan_dir, cal_path, out_path, *, temperature_c=None, salinity_p
     return n
 
 
-def convert(input_path, cal_path, out_path, *, temperature_c: float | None = None, salinity_psu: float | None = None,
+def convert(input_path: StrPath, cal_path: StrPath, out_path: StrPath, *, temperature_c: float | None = None, salinity_psu: float | None = None,
             allow_other_calibration: bool = False, chunk_profiles: int = 256, blur_correction: bool = True,
-            progress: bool = True, cloud_options: dict | None = None) -> dict:
+            progress: bool = True, cloud_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Convert a raw capture (`convert_capture`) or a scan folder (`convert_scan`), whichever
     ``input_path`` is; what ``ulscal convert INPUT`` runs.
 

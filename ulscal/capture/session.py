@@ -45,10 +45,23 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from ulscal.errors import UlscalError
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    from tqdm import tqdm as _Tqdm              # untyped (pyproject.toml): Any to mypy
+
+    from ulscal.calib.calfile import Calibration
+    from ulscal.capture.rawfile import RawCaptureWriter
+    from ulscal.protocol.client import DeviceStatus, ScannerClient
+    from ulscal.protocol.profile import ProfileRecord
+    from ulscal.protocol.table import ErrorFlag
+    from ulscal.scanner.kinematics import HeadKinematics
 
 __all__ = ["ScanConfig", "ScanResult", "ScanSteps", "ScanSession", "run_scan", "plan_steps", "CaptureSetupError",
            "ScanAbortedError", "DeviceFaultError"]
@@ -71,7 +84,7 @@ class DeviceFaultError(ScanAbortedError):
     error_flags : ulscal.protocol.ErrorFlag
     """
 
-    def __init__(self, message: str, error_flags):
+    def __init__(self, message: str, error_flags: ErrorFlag):
         super().__init__(message)
         self.error_flags = error_flags
 
@@ -105,12 +118,12 @@ class ScanSteps:
     def last_step(self) -> int:
         return self.step_of(self.n_profiles - 1)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"first_step": self.first_step, "step_size_steps": self.step_size_steps,
                 "direction": self.direction, "n_profiles": self.n_profiles}
 
 
-def _kinematics(cal):
+def _kinematics(cal: Calibration) -> HeadKinematics:
     from ulscal.scanner.kinematics import HeadKinematics
 
     d = cal.to_dict()
@@ -123,7 +136,7 @@ def _kinematics(cal):
                           np.asarray(h["T_body_head0"], dtype=float), tuple(st["sector_deg"]))
 
 
-def plan_steps(kin, start_deg: float, end_deg: float, step_deg: float) -> ScanSteps:
+def plan_steps(kin: HeadKinematics, start_deg: float, end_deg: float, step_deg: float) -> ScanSteps:
     """The scan plan in motor steps for a sector and an angle step (module docstring).
 
     Raises
@@ -141,7 +154,7 @@ def plan_steps(kin, start_deg: float, end_deg: float, step_deg: float) -> ScanSt
     kin.check_in_sector([start_deg, end_deg])
     lo, hi = kin.sector_deg
 
-    def inside(angle):              # nearest step, moved one step inward if it rounds out of the sector
+    def inside(angle: float) -> int:    # nearest step, moved one step inward if it rounds out of the sector
         s = kin.step_for_angle(angle)
         nominal = s * kin.step_deg + kin.zero_offset_deg
         if nominal < lo - 1e-9:
@@ -162,7 +175,7 @@ def plan_steps(kin, start_deg: float, end_deg: float, step_deg: float) -> ScanSt
 DEVICE_SECTOR_TOLERANCE_DEG = 0.1
 
 
-def fit_plan_to_device(steps: ScanSteps, sector_steps) -> tuple:
+def fit_plan_to_device(steps: ScanSteps, sector_steps: tuple[int, int] | None) -> tuple[ScanSteps, int]:
     """The plan with its ends moved inward onto the device's mechanical sector, if it leaves it.
 
     The host plans with the calibration's zero offset, the device limits its head with the
@@ -261,7 +274,7 @@ class ScanConfig:
     reconnect_timeout_s: float = 60.0
     max_reacquire: int = 3
     motion_timeout_s: float = 120.0
-    notes: dict = field(default_factory=dict)
+    notes: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -300,7 +313,7 @@ class ScanResult:
     path: str
     n_planned: int
     n_profiles: int
-    missing: list
+    missing: list[int]
     complete: bool
     resumed: bool
     received: int = 0
@@ -311,20 +324,21 @@ class ScanResult:
     duration_s: float = 0.0
     profiles_per_s: float = 0.0
     link_use: float = 0.0
-    link_stats: dict = field(default_factory=dict)
-    device: dict = field(default_factory=dict)
+    link_stats: dict[str, Any] = field(default_factory=dict)
+    device: dict[str, Any] = field(default_factory=dict)
     sector_trimmed_steps: int = 0
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         from ulscal.io.files import to_plain
 
         d = dict(self.__dict__)
         d["missing"] = _ranges(self.missing)
-        return to_plain(d)
+        plain: dict[str, Any] = to_plain(d)
+        return plain
 
 
-def _ranges(idx) -> list:
-    out = []
+def _ranges(idx: Iterable[int]) -> list[list[int]]:
+    out: list[list[int]] = []
     for i in sorted(idx):
         if out and i == out[-1][1] + 1:
             out[-1][1] = i
@@ -333,7 +347,7 @@ def _ranges(idx) -> list:
     return out
 
 
-def _runs(missing) -> list:
+def _runs(missing: Iterable[int]) -> list[tuple[int, int]]:
     return [(a, b) for a, b in _ranges(missing)]
 
 
@@ -341,10 +355,10 @@ class _Progress:
     """tqdm bar: profiles, profiles/s (tqdm's rate), link use (%), retransmitted and lost profiles;
     the postfix is refreshed at most 4× a second."""
 
-    def __init__(self, enabled: bool, total: int, initial: int, baud: int, client):
+    def __init__(self, enabled: bool, total: int, initial: int, baud: int, client: ScannerClient):
         self.client = client
         self.baud = baud
-        self.bar = None
+        self.bar: _Tqdm | None = None
         if enabled:
             from tqdm import tqdm
 
@@ -374,6 +388,16 @@ class _Progress:
             self.bar.close()
 
 
+_T = TypeVar("_T")
+
+
+def _set_by_run(value: _T | None, what: str) -> _T:
+    """``value``, which `ScanSession.run` sets before the methods that use it run."""
+    if value is None:
+        raise RuntimeError(f"ScanSession: no {what} yet (run() sets it up)")
+    return value
+
+
 class ScanSession:
     """One capture session (module docstring).
 
@@ -386,14 +410,14 @@ class ScanSession:
         Progress bar on stderr.
     """
 
-    def __init__(self, config: ScanConfig, *, client=None, progress: bool = True):
+    def __init__(self, config: ScanConfig, *, client: ScannerClient | None = None, progress: bool = True) -> None:
         self.config = config
         self.client = client
         self.progress = bool(progress)
         self._trimmed = 0
-        self.writer = None
+        self.writer: RawCaptureWriter | None = None
         self.steps: ScanSteps | None = None
-        self._bar = None
+        self._bar: _Progress | None = None
         self._received = 0
         self._replays = 0
         self._reacquired = 0
@@ -401,6 +425,23 @@ class ScanSession:
         self._disconnects = 0
         self._unexpected = 0
         self._reacquiring = False
+
+    # What `run` sets before it calls any of the methods below that use them.
+    @property
+    def _client(self) -> ScannerClient:
+        return _set_by_run(self.client, "client")
+
+    @property
+    def _writer(self) -> RawCaptureWriter:
+        return _set_by_run(self.writer, "capture writer")
+
+    @property
+    def _steps(self) -> ScanSteps:
+        return _set_by_run(self.steps, "scan plan")
+
+    @property
+    def _progress_bar(self) -> _Progress:
+        return _set_by_run(self._bar, "progress bar")
 
     # ------------------------------------------------------------------ entry point
     def run(self) -> ScanResult:
@@ -468,8 +509,11 @@ class ScanSession:
         try:
             have = writer.header.notes.get("scan_steps")
             if have is not None and have != steps.to_dict():
-                fitted = (f" after fitting it to the device's mechanical sector {info.sector_steps[0]}.."
-                          f"{info.sector_steps[1]} ({self._trimmed} steps trimmed)" if self._trimmed else "")
+                fitted = ""
+                if self._trimmed:
+                    assert info.sector_steps is not None    # fit_plan_to_device trims only to the device's sector
+                    fitted = (f" after fitting it to the device's mechanical sector {info.sector_steps[0]}.."
+                              f"{info.sector_steps[1]} ({self._trimmed} steps trimmed)")
                 raise CaptureSetupError(f"{cfg.out} was captured with the motor steps {have}, this plan gives "
                                         f"{steps.to_dict()}{fitted}: resume with the same calibration and sector "
                                         "(and device firmware), or capture into a new file")
@@ -512,7 +556,7 @@ class ScanSession:
     def _shutdown_device(self, *, stop: bool = False) -> None:
         """Laser off (and, after an error, stop a scan that may still run), then close the port.
         Best effort: a link that is gone cannot be told anything (the laser goes off at power-down)."""
-        c = self.client
+        c = self._client
         for what in (("stop",) if stop else ()) + ("laser",):
             try:
                 if not c.is_open:
@@ -526,11 +570,11 @@ class ScanSession:
         c.close()
 
     # ------------------------------------------------------------------ profiles
-    def _offer(self, rec) -> bool:
+    def _offer(self, rec: ProfileRecord) -> bool:
         """Write one received profile if it is a missing planned one (validated against the plan)."""
-        st = self.steps
+        st = self._steps
         i = int(rec.index)
-        w = self.writer
+        w = self._writer
         if not 0 <= i < st.n_profiles or rec.step != st.step_of(i) or rec.direction != st.direction:
             self._unexpected += 1
             return False
@@ -540,7 +584,7 @@ class ScanSession:
         self._received += 1
         if self._reacquiring:
             self._reacquired += 1
-        self._bar.update(1)
+        self._progress_bar.update(1)
         return True
 
     # ------------------------------------------------------------------ device states
@@ -548,7 +592,7 @@ class ScanSession:
         """Bring the device to IDLE, homed, laser on; take the missing profiles it still holds."""
         from ulscal.protocol.table import DeviceState, ErrorFlag
 
-        c, cfg = self.client, self.config
+        c, cfg = self._client, self.config
         st = c.get_status()
         if st.state == DeviceState.SCANNING:
             for rec in c.stop_scan_and_collect(timeout_s=cfg.motion_timeout_s):
@@ -558,8 +602,8 @@ class ScanSession:
         if st.state in (DeviceState.MOVING, DeviceState.HOMING, DeviceState.CAPTURING):
             st = c.wait_idle(timeout_s=cfg.motion_timeout_s)
         if st.state == DeviceState.BOOT or (st.error_flags & ErrorFlag.NOT_HOMED):
-            if st.state == DeviceState.BOOT and self.writer.n_profiles:
-                self.writer.add_event("device_restart", "the device is in BOOT (it restarted): homing it",
+            if st.state == DeviceState.BOOT and self._writer.n_profiles:
+                self._writer.add_event("device_restart", "the device is in BOOT (it restarted): homing it",
                                       error_flags=int(st.error_flags))
             c.home()
             st = c.wait_idle(timeout_s=cfg.motion_timeout_s)
@@ -567,18 +611,18 @@ class ScanSession:
         self._take_held(st)
         c.laser(True)
 
-    def _take_held(self, st) -> None:
+    def _take_held(self, st: DeviceStatus) -> None:
         """Retransmit the missing profiles the device still holds (after a reconnect or a crash)."""
         from ulscal.protocol.client import ProfileNotHeldError
 
         if not st.held_count:
             return
         lo, hi = st.held_first_index, st.next_profile_index
-        for i in self.writer.missing():
+        for i in self._writer.missing():
             if not lo <= i < hi:
                 continue
             try:
-                rec = self.client.retransmit_profile(i)
+                rec = self._client.retransmit_profile(i)
             except ProfileNotHeldError:
                 continue
             if self._offer(rec):
@@ -589,10 +633,10 @@ class ScanSession:
         from ulscal.protocol.client import (DeviceRestartedError, DeviceStalledError, GarbageFloodError, LinkLostError,
                                             NoReplyError)
 
-        st, cfg, w = self.steps, self.config, self.writer
+        st, cfg, w = self._steps, self.config, self._writer
         attempts = np.zeros(st.n_profiles, dtype=np.int32)
-        given_up: set = set()
-        first_pass = not self.writer.n_profiles
+        given_up: set[int] = set()
+        first_pass = not self._writer.n_profiles
         while True:
             todo = [i for i in w.missing() if i not in given_up]
             if not todo:
@@ -616,8 +660,8 @@ class ScanSession:
         from ulscal.protocol.client import DeviceErrorReport, NotHomedError, ProfileLost, ProfileReceived, ScanEnded
         from ulscal.protocol.table import ScanEnd
 
-        c, st, cfg, w = self.client, self.steps, self.config, self.writer
-        change = {"sector_start_step": st.step_of(a), "sector_end_step": st.step_of(b),
+        c, st, cfg, w = self._client, self._steps, self.config, self._writer
+        change: dict[str, int | float] = {"sector_start_step": st.step_of(a), "sector_end_step": st.step_of(b),
                   "step_size_steps": st.step_size_steps}
         for k in ("exposure_us", "threshold_dn", "gain_db", "laser_power_pct"):
             v = getattr(cfg, k)
@@ -634,10 +678,10 @@ class ScanSession:
             c.home()
             c.wait_idle(timeout_s=cfg.motion_timeout_s)
             stream = c.scan_stream(a, b - a + 1)
-        lost = []
-        fault = None
+        lost: list[int] = []
+        fault: DeviceErrorReport | None = None
 
-        def log_lost():
+        def log_lost() -> None:
             if lost:
                 w.add_event("profile_lost", f"{len(lost)} profiles lost on the link and no longer held by the "
                                             "device: they will be re-acquired", ranges=_ranges(lost))
@@ -666,11 +710,11 @@ class ScanSession:
             if not w.closed:
                 log_lost()
 
-    def _recover(self, err) -> None:
+    def _recover(self, err: Exception) -> None:
         """Re-establish a lost link (module docstring) or raise `ScanAbortedError`."""
         from ulscal.protocol.client import LinkError, PortOpenError, VersionMismatchError
 
-        c, cfg, w = self.client, self.config, self.writer
+        c, cfg, w = self._client, self.config, self._writer
         self._disconnects += 1
         w.add_event("disconnect", f"{type(err).__name__}: {err}", profiles=w.n_profiles)
         w.sync()
@@ -687,7 +731,7 @@ class ScanSession:
             if time.monotonic() >= deadline:
                 raise ScanAbortedError(f"the link to {cfg.port} was lost ({err}) and did not come back within "
                                        f"{cfg.reconnect_timeout_s:.0f} s (last: {last}); the capture {cfg.out} holds "
-                                       f"{w.n_profiles} of {self.steps.n_profiles} profiles: run the same command "
+                                       f"{w.n_profiles} of {self._steps.n_profiles} profiles: run the same command "
                                        "again to resume") from None
             time.sleep(0.5)
         if info.serial_number != w.header.serial_number:
@@ -697,6 +741,6 @@ class ScanSession:
         self._prepare()
 
 
-def run_scan(config: ScanConfig, *, client=None, progress: bool = True) -> ScanResult:
+def run_scan(config: ScanConfig, *, client: ScannerClient | None = None, progress: bool = True) -> ScanResult:
     """Run a scan session (`ScanSession`); see the module docstring."""
     return ScanSession(config, client=client, progress=progress).run()

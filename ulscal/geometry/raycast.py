@@ -17,11 +17,15 @@ The mesh is in one frame (call it ``mesh``); rays, points and results are in tha
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ulscal.geometry._checks import as_vectors
 from ulscal.errors import ShapeError
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["RayHits", "MeshRaycaster"]
 
@@ -73,7 +77,7 @@ class MeshRaycaster:
         Plane offsets: ``n · p = offset`` on triangle k, m.
     """
 
-    def __init__(self, vertices, triangles, object_index=None):
+    def __init__(self, vertices: ArrayLike, triangles: ArrayLike, object_index: ArrayLike | None = None) -> None:
         import open3d as o3d
 
         V = as_vectors(vertices, 3, "vertices")

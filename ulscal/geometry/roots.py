@@ -14,14 +14,15 @@ import numpy as np
 __all__ = ["illinois_point", "illinois_update"]
 
 
-def illinois_point(a, b, fa, fb) -> np.ndarray:
+def illinois_point(a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray) -> np.ndarray:
     """Secant point of each bracket (arrays broadcast); the midpoint where ``fa == fb``."""
     den = fb - fa
     ok = np.abs(den) > 0
     return np.where(ok, (a * fb - b * fa) / np.where(ok, den, 1.0), 0.5 * (a + b))
 
 
-def illinois_update(a, b, fa, fb, x, fx, side):
+def illinois_update(a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray, x: np.ndarray, fx: np.ndarray,
+                    side: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """New brackets after evaluating ``f(x) = fx``; returns ``(a, b, fa, fb, side)``.
 
     ``side`` (start with zeros) records which end was replaced last: −1 for ``a``, +1 for ``b``.

@@ -16,7 +16,12 @@ MSIS papers (``P_AC ≈ J1 P_AB J1ᵀ + J2 P_BC J2ᵀ``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 from ulscal.geometry._checks import as_vectors
 
@@ -80,7 +85,7 @@ def oplus_point(x_ab, p_b) -> np.ndarray:
     )
 
 
-def oplus_jacobians(x_ab, x_bc):
+def oplus_jacobians(x_ab: ArrayLike, x_bc: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of ``x_ab ⊕ x_bc`` w.r.t. ``x_ab`` (J1) and ``x_bc`` (J2), each (..., 3, 3)."""
     a = as_vectors(x_ab, 3, "x_ab")
     b = as_vectors(x_bc, 3, "x_bc")
@@ -108,7 +113,7 @@ def ominus_jacobian(x_ab) -> np.ndarray:
     return J
 
 
-def oplus_point_jacobians(x_ab, p_b):
+def oplus_point_jacobians(x_ab: ArrayLike, p_b: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of ``x_ab ⊕ p_b`` w.r.t. the pose (..., 2, 3) and the point (..., 2, 2)."""
     a = as_vectors(x_ab, 3, "x_ab")
     p = as_vectors(p_b, 2, "p_b")

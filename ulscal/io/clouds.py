@@ -35,24 +35,34 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from ulscal.errors import UlscalError
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable, Iterator, Mapping
+
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
+
+    #: A PLY header element: ``(name, count, [(property, numpy type code, or None for a list)])``.
+    _PlyElement = tuple[str, int, list[tuple[str, str | None]]]
+
 __all__ = ["write_cloud", "write_cloud_chunks", "read_cloud", "check_cloud_options", "CloudFormatError",
            "CLOUD_FORMATS"]
-
-from ulscal.errors import UlscalError
 
 
 class CloudFormatError(UlscalError, ValueError):
     """Unknown cloud format, or a file that is not a readable cloud."""
 
 
-def _check(cloud: dict) -> int:
+def _check(cloud: dict[str, Any]) -> int:
     xyz = np.asarray(cloud.get("xyz"))
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise CloudFormatError(f"cloud['xyz'] must be (N, 3); got {xyz.shape}")
-    n = xyz.shape[0]
+    n: int = xyz.shape[0]
     for k, v in cloud.items():
         if np.asarray(v).shape[:1] != (n,):
             raise CloudFormatError(f"attribute {k!r} has {np.asarray(v).shape[0]} values for {n} points")
@@ -64,7 +74,8 @@ CLOUD_FORMATS = (".ply", ".pcd", ".xyz", ".e57", ".las", ".laz", ".mcap")
 _STREAMED = (".ply", ".pcd", ".xyz")
 
 
-def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None = None, float32: bool | None = None,
+def write_cloud(path: StrPath, cloud: dict[str, Any], *, T_world_body: ArrayLike | None = None,
+                sidecars: Mapping[StrPath, str | bytes] | None = None, float32: bool | None = None,
                 normals: bool = False, bag_messages: str = "profile", frame_id: str | None = None) -> Path:
     """Write a cloud; the format follows the suffix (`CLOUD_FORMATS`: .ply, .pcd, .xyz, .e57,
     .las, .laz, .mcap).
@@ -91,6 +102,7 @@ def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None =
     if normals or path.suffix.lower() in (".pcd", ".xyz") or float32:
         return write_cloud_chunks(path, [cloud], T_world_body=T_world_body, sidecars=sidecars, float32=float32,
                                   normals=normals, bag_messages=bag_messages, frame_id=frame_id)
+    assert writer is not None  # only .pcd and .xyz have no writer, and they were written above
     with _atomic_cloud(path, sidecars) as tmp:
         if writer is _write_e57:
             writer(tmp, cloud, T_world_body)
@@ -101,7 +113,7 @@ def write_cloud(path, cloud: dict, *, T_world_body=None, sidecars: dict | None =
     return path
 
 
-def check_cloud_options(path, *, float32: bool | None = None, bag_messages: str = "profile") -> None:
+def check_cloud_options(path: StrPath, *, float32: bool | None = None, bag_messages: str = "profile") -> None:
     """A `CloudFormatError` for an unknown format or options it does not take (checked before
     any work, e.g. by ``ulscal convert``)."""
     path = Path(path)
@@ -114,37 +126,39 @@ def check_cloud_options(path, *, float32: bool | None = None, bag_messages: str 
         raise CloudFormatError(f"{path}: bag messages per {bag_messages!r}; use 'profile' or 'scan'")
 
 
-def _writer(path: Path, float32: bool | None = None, bag_messages: str = "profile"):
+def _writer(path: Path, float32: bool | None = None, bag_messages: str = "profile") -> Callable[..., None] | None:
     """The writer of ``path``'s format (None for those only `write_cloud_chunks` streams)."""
     check_cloud_options(path, float32=float32, bag_messages=bag_messages)
     suffix = path.suffix.lower()
-    return {".ply": _write_ply, ".e57": _write_e57, ".las": _write_las, ".laz": _write_las,
-            ".mcap": _write_bag}.get(suffix)
+    writers: dict[str, Callable[..., None]] = {".ply": _write_ply, ".e57": _write_e57, ".las": _write_las,
+                                               ".laz": _write_las, ".mcap": _write_bag}
+    return writers.get(suffix)
 
 
-def _write_bag(path, tmp, cloud, **options):
+def _write_bag(path: Path, tmp: Path, cloud: dict[str, Any], **options: Any) -> None:
     from ulscal.io.cloud_formats import write_bag
 
     write_bag(path, tmp, cloud, **options)
 
 
 @contextlib.contextmanager
-def _atomic_cloud(path: Path, sidecars: dict | None, offset=None):
+def _atomic_cloud(path: Path, sidecars: Mapping[StrPath, str | bytes] | None,
+                  offset: np.ndarray | None = None) -> Iterator[Path]:
     """A temp path for the cloud; on a clean exit the sidecars are written beside their own
     temp paths and everything is committed together (`atomic_paths`, mode 0o644). A float32
     cloud's ``offset`` is added to its ``.meta.json`` sidecars as ``coordinate_offset_m``."""
     from ulscal.io.files import atomic_paths
 
-    sidecars = {Path(k): v for k, v in (sidecars or {}).items()}
+    files = {Path(k): v for k, v in (sidecars or {}).items()}
     if offset is not None:
-        sidecars = {k: _with_offset(k, v, offset) for k, v in sidecars.items()}
-    with atomic_paths(path, *sidecars, mode=0o644) as temps:
+        files = {k: _with_offset(k, v, offset) for k, v in files.items()}
+    with atomic_paths(path, *files, mode=0o644) as temps:
         yield temps[0]
-        for tmp, data in zip(temps[1:], sidecars.values()):
+        for tmp, data in zip(temps[1:], files.values()):
             tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else bytes(data))
 
 
-def _with_offset(path: Path, data, offset):
+def _with_offset(path: Path, data: str | bytes, offset: np.ndarray) -> str | bytes:
     if not path.name.endswith(".meta.json"):
         return data
     from ulscal.io.cloud_meta import cloud_meta_text
@@ -155,7 +169,8 @@ def _with_offset(path: Path, data, offset):
     return cloud_meta_text({**doc, "coordinate_offset_m": [float(v) for v in offset]})
 
 
-def write_cloud_chunks(path, chunks, *, T_world_body=None, sidecars: dict | None = None, float32: bool | None = None,
+def write_cloud_chunks(path: StrPath, chunks: Iterable[dict[str, Any]], *, T_world_body: ArrayLike | None = None,
+                       sidecars: Mapping[StrPath, str | bytes] | None = None, float32: bool | None = None,
                        normals: bool = False, bag_messages: str = "profile", frame_id: str | None = None) -> Path:
     """Write a cloud given as a sequence of chunks, each a dict like `write_cloud`'s with the
     same keys (in the same order) and kinds of values.
@@ -205,7 +220,7 @@ def write_cloud_chunks(path, chunks, *, T_world_body=None, sidecars: dict | None
     return path
 
 
-def read_cloud(path) -> dict:
+def read_cloud(path: StrPath) -> dict[str, Any]:
     """Read a cloud written by `write_cloud` (or any PLY/PCD/XYZ/E57/LAS/LAZ with x, y, z, or
     ROS 2 bag of PointCloud2); the coordinate offset of a float32 file is added back."""
     from ulscal.io import cloud_formats as cf
@@ -214,8 +229,9 @@ def read_cloud(path) -> dict:
     if not path.exists():
         raise CloudFormatError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    readers = {".ply": _read_ply, ".pcd": cf.read_pcd, ".xyz": cf.read_xyz, ".e57": _read_e57, ".las": _read_las,
-               ".laz": _read_las, ".mcap": cf.read_bag}
+    readers: dict[str, Callable[[Path], dict[str, Any]]] = {
+        ".ply": _read_ply, ".pcd": cf.read_pcd, ".xyz": cf.read_xyz, ".e57": _read_e57, ".las": _read_las,
+        ".laz": _read_las, ".mcap": cf.read_bag}
     if suffix not in readers:
         raise CloudFormatError(f"{path}: unknown cloud format {suffix!r}; use {', '.join(CLOUD_FORMATS)}")
     try:
@@ -227,18 +243,19 @@ def read_cloud(path) -> dict:
 
 
 # ----------------------------------------------------------------------------- PLY
-def _write_ply(path, cloud):
+def _write_ply(path: Path, cloud: dict[str, Any]) -> None:
     import open3d as o3d
 
     pc = o3d.t.geometry.PointCloud(o3d.core.Device("CPU:0"))
-    pc.point.positions = o3d.core.Tensor(np.asarray(cloud["xyz"], dtype=np.float64))
+    # open3d's stubs give Tensor's dtype and device no defaults, and write_point_cloud a PathLike only
+    pc.point.positions = o3d.core.Tensor(np.asarray(cloud["xyz"], dtype=np.float64))  # type: ignore[call-overload]
     for k, v in cloud.items():
         if k == "xyz":
             continue
         a = np.asarray(v)
         a = a.astype(np.float64 if a.dtype.kind == "f" else np.int32).reshape(-1, 1)
-        pc.point[k] = o3d.core.Tensor(a)
-    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
+        pc.point[k] = o3d.core.Tensor(a)  # type: ignore[call-overload]  # stubs: as above
+    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):  # type: ignore[arg-type]  # as above
         raise CloudFormatError(f"{path}: Open3D could not write the PLY file")
 
 
@@ -249,7 +266,7 @@ _PLY_FORMATS = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": 
 _PLY_MAX_HEADER = 1 << 16
 
 
-def _ply_header(path: Path, data: bytes):
+def _ply_header(path: Path, data: bytes) -> tuple[str, list[_PlyElement], int, np.ndarray]:
     """``(format, elements, body offset, coordinate offset (3,))`` of a PLY file; ``elements`` is a list of
     ``(name, count, [(prop, numpy type code) | (prop, None) for a list property])``."""
     end = data.find(b"end_header", 0, _PLY_MAX_HEADER)
@@ -260,7 +277,9 @@ def _ply_header(path: Path, data: bytes):
         raise CloudFormatError(f"{path}: the PLY header is cut off")
     from ulscal.io.cloud_formats import header_offset
 
-    fmt, elements, offset = None, [], np.zeros(3)
+    fmt: str | None = None
+    elements: list[_PlyElement] = []
+    offset = np.zeros(3)
     for raw in data[:end].decode("ascii", "replace").splitlines()[1:]:
         w = raw.split()
         if w and w[0] == "comment" and header_offset(raw) is not None:
@@ -283,7 +302,7 @@ def _ply_header(path: Path, data: bytes):
     return fmt, elements, nl + 1, offset
 
 
-def _read_ply(path):
+def _read_ply(path: StrPath) -> dict[str, Any]:
     """Read the vertex element of a PLY file strictly: every promised vertex must be there and
     parse (a truncated or malformed file is an error, never points at zero); every vertex
     property becomes an attribute of its own name (``nx``, ``red`` …), ``x y z`` the points."""
@@ -307,8 +326,8 @@ def _read_ply(path):
         for before in elements[:k]:
             if any(t is None for _, t in before[2]):
                 raise CloudFormatError(f"{path}: a list element before the vertices: not a point cloud ulscal reads")
-            off += before[1] * np.dtype([(p, endian + t) for p, t in before[2]]).itemsize
-        dt = np.dtype([(p, endian + t) for p, t in props])
+            off += before[1] * np.dtype([(p, endian + cast(str, t)) for p, t in before[2]]).itemsize  # no list: checked
+        dt = np.dtype([(p, endian + cast(str, t)) for p, t in props])  # no list property: checked above
         need = n * dt.itemsize
         if len(data) - off < need:
             have = max(0, len(data) - off) // dt.itemsize if dt.itemsize else 0
@@ -323,7 +342,7 @@ def _read_ply(path):
     return out
 
 
-def _ply_ascii_rows(path, data: bytes, off: int, before, n: int, n_props: int) -> np.ndarray:
+def _ply_ascii_rows(path: Path, data: bytes, off: int, before: list[_PlyElement], n: int, n_props: int) -> np.ndarray:
     lines = data[off:].decode("ascii", "replace").splitlines()
     lines = [ln for ln in lines if ln.strip()]
     skip = sum(e[1] for e in before)
@@ -342,7 +361,7 @@ def _ply_ascii_rows(path, data: bytes, off: int, before, n: int, n_props: int) -
 
 
 # ----------------------------------------------------------------------------- E57
-def _write_e57(path, cloud, T_world_body):
+def _write_e57(path: Path, cloud: dict[str, Any], T_world_body: ArrayLike | None) -> None:
     import pye57
 
     from ulscal.geometry.transforms import quat_from_R
@@ -364,7 +383,7 @@ def _write_e57(path, cloud, T_world_body):
             e.close()
 
 
-def _read_e57(path):
+def _read_e57(path: Path) -> dict[str, Any]:
     import pye57
 
     from ulscal.geometry.transforms import transform_from_quat
@@ -390,7 +409,7 @@ def _read_e57(path):
 _LAS_SCALE = 1e-5
 
 
-def _write_las(path, cloud):
+def _write_las(path: Path, cloud: dict[str, Any]) -> None:
     import laspy
 
     xyz = np.asarray(cloud["xyz"], dtype=np.float64)
@@ -409,7 +428,7 @@ def _write_las(path, cloud):
     las.write(str(path))
 
 
-def _read_las(path):
+def _read_las(path: Path) -> dict[str, Any]:
     import laspy
 
     las = laspy.read(str(path))

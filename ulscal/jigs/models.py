@@ -81,7 +81,8 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from types import EllipsisType
+from typing import TYPE_CHECKING, Any, overload
 
 import numpy as np
 
@@ -90,6 +91,15 @@ from ulscal.errors import UlscalError, read_json_object
 from ulscal.geometry._checks import as_vectors
 from ulscal.geometry.transforms import R_from_rotvec, apply_points, invert, make_transform
 from ulscal.jigs.targets import target_from_dict
+
+if TYPE_CHECKING:
+    from collections.abc import Collection
+
+    import open3d as o3d
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
+
+    from ulscal.jigs.targets import CharucoTarget, ChessboardTarget
 
 __all__ = [
     "JigModelError", "Material", "TriMesh", "JigObject", "TargetPlacement", "Feature", "JigModel",
@@ -120,8 +130,16 @@ def _where(src: str, path: str) -> str:
     return f"{src}: {path}" if path else src
 
 
-def _num(d: dict, key: str, where: str, *, lo: float | None = None, hi: float | None = None,
-         positive: bool = False, default: Any = ...) -> float:
+@overload
+def _num(d: dict[str, Any], key: str, where: str, *, lo: float | None = None, hi: float | None = None,
+         positive: bool = False, default: float | EllipsisType = ...) -> float: ...
+@overload
+def _num(d: dict[str, Any], key: str, where: str, *, lo: float | None = None, hi: float | None = None,
+         positive: bool = False, default: None) -> float | None: ...
+
+
+def _num(d: dict[str, Any], key: str, where: str, *, lo: float | None = None, hi: float | None = None,
+         positive: bool = False, default: float | None | EllipsisType = ...) -> float | None:
     if key not in d:
         if default is ...:
             raise JigModelError(f"{where}: missing {key!r}")
@@ -137,7 +155,8 @@ def _num(d: dict, key: str, where: str, *, lo: float | None = None, hi: float | 
     return v
 
 
-def _vec(d: dict, key: str, n: int, where: str, *, positive: bool = False, default: Any = ...) -> np.ndarray:
+def _vec(d: dict[str, Any], key: str, n: int, where: str, *, positive: bool = False,
+         default: ArrayLike | EllipsisType = ...) -> np.ndarray:
     if key not in d:
         if default is ...:
             raise JigModelError(f"{where}: missing {key!r}")
@@ -154,7 +173,8 @@ def _vec(d: dict, key: str, n: int, where: str, *, positive: bool = False, defau
     return a
 
 
-def _str(d: dict, key: str, where: str, *, choices=None, default: Any = ...) -> str:
+def _str(d: dict[str, Any], key: str, where: str, *, choices: Collection[str] | None = None,
+         default: str | EllipsisType = ...) -> str:
     if key not in d:
         if default is ...:
             raise JigModelError(f"{where}: missing {key!r}")
@@ -167,7 +187,7 @@ def _str(d: dict, key: str, where: str, *, choices=None, default: Any = ...) -> 
     return v
 
 
-def _text(d: dict, key: str, where: str) -> str:
+def _text(d: dict[str, Any], key: str, where: str) -> str:
     v = d.get(key, "")
     if isinstance(v, list) and all(isinstance(x, str) for x in v):
         return "\n".join(v)
@@ -239,7 +259,7 @@ class TriMesh:
     triangles: np.ndarray
     object_index: np.ndarray
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         v = np.ascontiguousarray(self.vertices, dtype=np.float64)
         t = np.ascontiguousarray(self.triangles, dtype=np.int32)
         o = np.ascontiguousarray(self.object_index, dtype=np.int32)
@@ -273,7 +293,7 @@ class TriMesh:
                    np.vstack([m.triangles + o for m, o in zip(meshes, offs)]),
                    np.concatenate([m.object_index for m in meshes]))
 
-    def transformed(self, T_dst_src) -> "TriMesh":
+    def transformed(self, T_dst_src: np.ndarray) -> "TriMesh":
         """The mesh with its vertices mapped by ``T_dst_src`` (4×4)."""
         return TriMesh(apply_points(T_dst_src, self.vertices), self.triangles, self.object_index)
 
@@ -292,11 +312,13 @@ class TriMesh:
         a, b, c = (self.vertices[self.triangles[:, k]] for k in range(3))
         n = np.cross(b - a, c - a)
         ln = np.linalg.norm(n, axis=1, keepdims=True)
-        return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+        unit: np.ndarray = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+        return unit
 
     def triangle_areas(self) -> np.ndarray:
         a, b, c = (self.vertices[self.triangles[:, k]] for k in range(3))
-        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        area: np.ndarray = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        return area
 
     def max_edge_length(self) -> float:
         v = self.vertices[self.triangles]
@@ -319,7 +341,7 @@ class TriMesh:
         reverse = e[:, 1] * n + e[:, 0]
         return bool(np.all(np.isin(reverse, directed, assume_unique=True)))
 
-    def sample_points(self, n: int, rng=None) -> tuple[np.ndarray, np.ndarray]:
+    def sample_points(self, n: int, rng: int | np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Area-uniform random points on the surface.
 
         Returns
@@ -336,7 +358,7 @@ class TriMesh:
         p = np.einsum("nk,nkj->nj", w, self.vertices[self.triangles[tri]])
         return p, tri
 
-    def to_open3d(self):
+    def to_open3d(self) -> o3d.geometry.TriangleMesh:
         """Legacy ``open3d.geometry.TriangleMesh`` (float64) with vertex and triangle normals."""
         import open3d as o3d
 
@@ -346,7 +368,7 @@ class TriMesh:
         m.compute_vertex_normals()
         return m
 
-    def to_open3d_tensor(self):
+    def to_open3d_tensor(self) -> o3d.t.geometry.TriangleMesh:
         """``open3d.t.geometry.TriangleMesh`` for ``o3d.t.geometry.RaycastingScene``.
 
         Positions float32 (what Embree uses: ~0.1 µm resolution at 1 m), indices int32, and a
@@ -356,9 +378,10 @@ class TriMesh:
         import open3d as o3d
 
         m = o3d.t.geometry.TriangleMesh()
-        m.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
-        m.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.int32))
-        m.triangle.object_index = o3d.core.Tensor(self.object_index.astype(np.int32))
+        # open3d's stubs give Tensor's dtype and device no defaults (the binding has them)
+        m.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))  # type: ignore[call-overload]
+        m.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.int32))  # type: ignore[call-overload]
+        m.triangle.object_index = o3d.core.Tensor(self.object_index.astype(np.int32))  # type: ignore[call-overload]
         return m
 
 
@@ -384,7 +407,7 @@ def _grid_quads(nu: int, nv: int, *, wrap_u: bool = False) -> np.ndarray:
     return np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
 
 
-def _box_mesh(size, max_edge: float | None) -> tuple[np.ndarray, np.ndarray]:
+def _box_mesh(size: ArrayLike, max_edge: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Closed box centred on the origin, outward normals; faces gridded so edges ≤ max_edge."""
     h = np.asarray(size, float) / 2.0
     verts, tris, off = [], [], 0
@@ -461,7 +484,7 @@ def cylinder_segments(radius_m: float, tol_m: float = SURFACE_TOL_M, max_edge_m:
     return n, R * (1.0 - math.cos(math.pi / n))
 
 
-def _cylinder_mesh(R: float, L: float, caps: bool, inward: bool, max_edge: float | None):
+def _cylinder_mesh(R: float, L: float, caps: bool, inward: bool, max_edge: float | None) -> tuple[np.ndarray, np.ndarray]:
     n, delta = cylinder_segments(R, SURFACE_TOL_M, max_edge)
     Rv = R + delta / 2.0
     nz = 1 if max_edge is None else max(1, math.ceil(L * math.sqrt(2) / max_edge))
@@ -537,10 +560,10 @@ class PipeSurface:
     dent_angle_rad: float = 0.0
     dent_z_m: float = 0.0
 
-    def radius(self, theta, z) -> np.ndarray:
+    def radius(self, theta: ArrayLike, z: ArrayLike) -> np.ndarray:
         """Surface radius (m) at angles ``theta`` (rad) and axial positions ``z`` (m)."""
         theta, z = np.asarray(theta, float), np.asarray(z, float)
-        r = self.radius_m * (1.0 + 0.5 * self.ovality * np.cos(2.0 * (theta - self.ovality_angle_rad)))
+        r: np.ndarray = self.radius_m * (1.0 + 0.5 * self.ovality * np.cos(2.0 * (theta - self.ovality_angle_rad)))
         if self.dent_depth_m > 0:
             dth = np.angle(np.exp(1j * (theta - self.dent_angle_rad)))
             rho = np.hypot(self.radius_m * dth, z - self.dent_z_m)
@@ -573,7 +596,7 @@ class PipeSurface:
             h_wall = min(h_wall, max_edge_m / math.sqrt(2))
             h_dent = min(h_dent, max_edge_m / math.sqrt(2))
 
-        def samples(lo, hi, h):
+        def samples(lo: float, hi: float, h: float) -> np.ndarray:
             n = max(1, math.ceil((hi - lo) / h))
             return np.linspace(lo, hi, n + 1)
 
@@ -600,14 +623,14 @@ class PipeSurface:
         return np.mod(th, 2 * math.pi), z
 
 
-def _pipe_params(p: dict) -> PipeSurface:
+def _pipe_params(p: dict[str, Any]) -> PipeSurface:
     d = p.get("dent") or {}
     return PipeSurface(p["radius_m"], p["length_m"], p.get("ovality", 0.0),
                        math.radians(p.get("ovality_angle_deg", 0.0)), d.get("depth_m", 0.0),
                        d.get("radius_m", 0.0), math.radians(d.get("angle_deg", 0.0)), d.get("z_m", 0.0))
 
 
-def _pipe_mesh(p: dict, max_edge: float | None):
+def _pipe_mesh(p: dict[str, Any], max_edge: float | None) -> tuple[np.ndarray, np.ndarray]:
     surf = _pipe_params(p)
     th, z = surf.grid(SURFACE_TOL_M, max_edge)
     order = np.argsort(th)
@@ -616,7 +639,7 @@ def _pipe_mesh(p: dict, max_edge: float | None):
     r = surf.radius(TH, Z)
     nth, nz = len(th), len(z) - 1
 
-    def layer(rr):
+    def layer(rr: np.ndarray) -> np.ndarray:
         return np.column_stack([(rr * np.cos(TH)).ravel(), (rr * np.sin(TH)).ravel(), Z.ravel()])
 
     tri = _grid_quads(nth, nz, wrap_u=True)              # normals outward (away from the axis)
@@ -641,7 +664,7 @@ def _pipe_mesh(p: dict, max_edge: float | None):
     return np.vstack([vo, vi]), np.vstack(tris)
 
 
-def _block_wall_boxes(p: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+def _block_wall_boxes(p: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(centre (3,), size (3,)) of every block and mortar joint of a ``block_wall`` (object frame)."""
     Lb, Hb, Db = p["block_size_m"]
     j = p["joint_m"]
@@ -721,7 +744,7 @@ class JigObject:
 
     name: str
     shape: str
-    params: dict
+    params: dict[str, Any]
     T_frame_obj: np.ndarray
     material: Material
     description: str = ""
@@ -775,7 +798,7 @@ class JigObject:
         """
         return self.mesh_local(max_edge_m).transformed(self.T_frame_obj)
 
-    def surface_deviation(self, p_frame) -> np.ndarray:
+    def surface_deviation(self, p_frame: ArrayLike) -> np.ndarray:
         """Distance (m) of model-frame points (..., 3) from the object's analytic surface.
 
         Exact for spheres, cylinders and boxes; for a pipe the radial difference to its named
@@ -785,27 +808,31 @@ class JigObject:
         p = apply_points(invert(self.T_frame_obj), as_vectors(p_frame, 3, "p_frame"))
         q = self.params
         if self.shape == "sphere":
-            return np.abs(np.linalg.norm(p, axis=-1) - q["radius_m"])
+            d_sphere: np.ndarray = np.abs(np.linalg.norm(p, axis=-1) - q["radius_m"])
+            return d_sphere
         if self.shape == "cylinder":
             R, h = q["radius_m"], q["length_m"] / 2
             r, az = np.hypot(p[..., 0], p[..., 1]), np.abs(p[..., 2])
-            d_side = np.where(az <= h, np.abs(r - R), np.hypot(r - R, az - h))
+            d_side: np.ndarray = np.where(az <= h, np.abs(r - R), np.hypot(r - R, az - h))
             if not q.get("caps", True):
                 return d_side
             d_cap = np.where(r <= R, np.abs(az - h), np.hypot(r - R, az - h))
-            return np.minimum(d_side, d_cap)
+            d_both: np.ndarray = np.minimum(d_side, d_cap)
+            return d_both
         if self.shape in ("box", "plate"):
             hs = np.asarray(q["size_m"]) / 2
             d = np.abs(p) - hs
             outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
             inside = np.minimum(np.max(d, axis=-1), 0.0)
-            return np.abs(outside + inside)
+            d_box: np.ndarray = np.abs(outside + inside)
+            return d_box
         if self.shape == "pipe":
             surf = _pipe_params(q)
             th = np.arctan2(p[..., 1], p[..., 0])
             r = np.hypot(p[..., 0], p[..., 1])
             z = np.clip(p[..., 2], -surf.length_m / 2, surf.length_m / 2)
-            return np.abs(r - surf.radius(th, z))
+            d_pipe: np.ndarray = np.abs(r - surf.radius(th, z))
+            return d_pipe
         raise JigModelError(f"object {self.name!r}: no analytic surface for shape {self.shape!r}")
 
 
@@ -819,7 +846,7 @@ def _explicit_mesh(obj: JigObject) -> tuple[np.ndarray, np.ndarray]:
             path = obj.source_dir / path
         if not path.exists():
             raise JigModelError(f"object {obj.name!r}: mesh file {str(path)!r} not found")
-        m = o3d.io.read_triangle_mesh(str(path))
+        m = o3d.io.read_triangle_mesh(str(path))  # type: ignore[arg-type]  # stubs: PathLike only; str is taken
         v, t = np.asarray(m.vertices, float), np.asarray(m.triangles, np.int64)
         if len(t) == 0:
             raise JigModelError(f"object {obj.name!r}: mesh file {str(path)!r} holds no triangles")
@@ -843,7 +870,7 @@ class TargetPlacement:
     """
 
     name: str
-    target: Any
+    target: ChessboardTarget | CharucoTarget
     T_rig_board: np.ndarray
     plate: str
     description: str = ""
@@ -894,11 +921,11 @@ class Feature:
     nominal: float | None
     tolerance: float | None
     uncertainty: float | None
-    definition: dict
+    definition: dict[str, Any]
     range_class: str | None = None
     description: str = ""
 
-    def _in_mm(self, x):
+    def _in_mm(self, x: float | None) -> float | None:
         if x is None or self.unit not in ("mm", "um"):
             return None
         return x if self.unit == "mm" else x * 1e-3
@@ -921,7 +948,8 @@ class Feature:
         """Nominal in SI (m or rad)."""
         if self.nominal is None:
             return None
-        return {"mm": 1e-3, "um": 1e-6, "deg": math.pi / 180}[self.unit] * self.nominal
+        scale: dict[str | None, float] = {"mm": 1e-3, "um": 1e-6, "deg": math.pi / 180}
+        return scale[self.unit] * self.nominal
 
 
 @dataclass(frozen=True, eq=False)
@@ -947,13 +975,13 @@ class JigModel:
     kind: str
     description: str
     frame: str
-    objects: tuple
-    targets: tuple
-    features: tuple
-    mount: dict
+    objects: tuple[JigObject, ...]
+    targets: tuple[TargetPlacement, ...]
+    features: tuple[Feature, ...]
+    mount: dict[str, np.ndarray]
     notes: str = ""
     source: str = ""
-    raw: dict = field(default_factory=dict, repr=False)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def object(self, name: str) -> JigObject:
         for o in self.objects:
@@ -987,7 +1015,7 @@ class JigModel:
             parts.append(TriMesh(m.vertices, m.triangles, np.full(m.n_triangles, i, np.int32)))
         return TriMesh.concatenate(parts)
 
-    def export_mesh(self, path, max_edge_m: float | None = None) -> Path:
+    def export_mesh(self, path: StrPath, max_edge_m: float | None = None) -> Path:
         """Write the model mesh as PLY or STL (by suffix) with open3d; returns the path.
 
         STL gets triangle normals (required by the format); PLY keeps shared vertices.
@@ -999,7 +1027,8 @@ class JigModel:
         if suffix not in (".ply", ".stl"):
             raise JigModelError(f"export_mesh: unsupported suffix {path.suffix!r} of {str(path)!r}; use .ply or .stl")
         m = self.mesh(max_edge_m).to_open3d()
-        ok = o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, write_vertex_normals=suffix == ".ply")
+        ok = o3d.io.write_triangle_mesh(str(path), m, write_ascii=False,  # type: ignore[arg-type]  # as read_triangle_mesh
+                                        write_vertex_normals=suffix == ".ply")
         if not ok:
             raise JigModelError(f"export_mesh: open3d could not write {str(path)!r}")
         return path
@@ -1020,7 +1049,7 @@ _SHAPE_KEYS = {
 _OBJ_KEYS = {"name", "shape", "pose", "material"}
 
 
-def _material(d: Any, materials: dict, where: str) -> Material:
+def _material(d: Any, materials: dict[str, Material], where: str) -> Material:
     if isinstance(d, str):
         if d not in materials:
             raise JigModelError(f"{where}.material: unknown material {d!r} (defined: {', '.join(sorted(materials)) or 'none'})")
@@ -1031,15 +1060,15 @@ def _material(d: Any, materials: dict, where: str) -> Material:
                     str(d.get("name", "")), _text(d, "description", where))
 
 
-def _int(d: dict, key: str, where: str, lo: int = 1) -> int:
+def _int(d: dict[str, Any], key: str, where: str, lo: int = 1) -> int:
     v = d.get(key)
     if isinstance(v, bool) or not isinstance(v, int) or v < lo:
         raise JigModelError(f"{where}.{key} must be an integer ≥ {lo}; got {v!r}")
     return v
 
 
-def _shape_params(d: dict, shape: str, where: str) -> dict:
-    p: dict = {}
+def _shape_params(d: dict[str, Any], shape: str, where: str) -> dict[str, Any]:
+    p: dict[str, Any] = {}
     if shape in ("box", "plate"):
         p["size_m"] = tuple(_vec(d, "size_m", 3, where, positive=True))
     elif shape == "sphere":
@@ -1123,7 +1152,7 @@ def _shape_params(d: dict, shape: str, where: str) -> dict:
     return p
 
 
-def _object(d: Any, k: int, materials: dict, src: str, source_dir: Path | None) -> JigObject:
+def _object(d: Any, k: int, materials: dict[str, Material], src: str, source_dir: Path | None) -> JigObject:
     where = _where(src, f"objects[{k}]")
     if not isinstance(d, dict):
         raise JigModelError(f"{where} must be a JSON object")
@@ -1179,8 +1208,9 @@ def _feature(d: Any, k: int, object_names: set[str], src: str) -> Feature:
     if kind != "plane" and vals["tolerance"] is None:
         raise JigModelError(f"{where}: missing 'tolerance_{unit}'")
     for q in ("tolerance", "uncertainty"):
-        if vals[q] is not None and vals[q] < 0:
-            raise JigModelError(f"{where}.{q}_{unit} must be ≥ 0; got {vals[q]}")
+        vq = vals[q]
+        if vq is not None and vq < 0:
+            raise JigModelError(f"{where}.{q}_{unit} must be ≥ 0; got {vq}")
     defn = d.get("definition")
     if not isinstance(defn, dict) or not defn:
         raise JigModelError(f"{where}: 'definition' must be a non-empty object saying how it is measured")
@@ -1217,7 +1247,7 @@ def jig_from_dict(doc: Any, source: str = "<dict>", source_dir: Path | None = No
     mats_doc = doc.get("materials", {})
     if not isinstance(mats_doc, dict):
         raise JigModelError(f"{src}.materials must be an object of name → material")
-    materials = {}
+    materials: dict[str, Material] = {}
     for mname, md in mats_doc.items():
         mw = f"{src}: materials.{mname}"
         _check_keys(md, {"albedo", "specular_f0"}, mw)

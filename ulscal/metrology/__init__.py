@@ -17,12 +17,22 @@ Stages (each a module with plain functions on arrays; files only at the edges):
 Heavy imports (Open3D, SciPy, matplotlib) happen inside the functions that need them.
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 from ulscal.metrology.errors import CloudInputError, MetaError, MetrologyError, RegistrationError
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+
+    from ulscal.jigs.models import JigModel
 
 __all__ = ["MetrologyError", "CloudInputError", "MetaError", "RegistrationError", "run_report"]
 
 
-def run_report(cloud_path, jig, out_dir, meta=None, **kwargs) -> dict:
+def run_report(cloud_path: StrPath, jig: StrPath | JigModel, out_dir: StrPath,
+               meta: StrPath | dict[str, Any] | None = None, **kwargs: Any) -> dict[str, Any]:
     """Make the jig report of a scan; see `ulscal.metrology.report.run_report`."""
     from ulscal.metrology.report import run_report as _run
 

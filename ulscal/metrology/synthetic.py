@@ -33,10 +33,19 @@ angle; the truth (noise-free point, object index) is returned beside the cloud.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from ulscal.geometry.transforms import R_from_rotvec, apply_directions, invert
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ulscal.geometry.raycast import MeshRaycaster
+    from ulscal.jigs.models import JigModel
+    from ulscal.scanner.device import DeviceProfile
+    from ulscal.scanner.kinematics import HeadKinematics
 
 __all__ = ["SyntheticScan", "simulate_jig_scan", "DEFAULT_SIGMA_THETA_RAD"]
 
@@ -64,14 +73,15 @@ class SyntheticScan:
         Head angle of every profile.
     """
 
-    cloud: dict
+    cloud: dict[str, np.ndarray]
     p_true_body: np.ndarray
     object_index: np.ndarray
     T_jig_body: np.ndarray
     head_angles_deg: np.ndarray
 
 
-def _scan_scene(jig, T_jig_body, device: str):
+def _scan_scene(jig: JigModel, T_jig_body: ArrayLike | None,
+                device: str) -> tuple[DeviceProfile, HeadKinematics, np.ndarray, MeshRaycaster]:
     """The device and its head kinematics, the true pose ``T_jig_body`` (4, 4) (default: the
     jig's mount) and the jig mesh in the body frame, ready for ray casting."""
     from ulscal.scanner.device import load_device
@@ -85,17 +95,20 @@ def _scan_scene(jig, T_jig_body, device: str):
     return dev, kin, T_jb, scene
 
 
-def _cross_fan(v, w, delta, C, apex, n_rec):
+def _cross_fan(v: np.ndarray, w: np.ndarray, delta: np.ndarray, C: np.ndarray, apex: np.ndarray,
+               n_rec: np.ndarray) -> np.ndarray:
     """Camera rays ``v`` (n, 3) turned by ``delta`` (n,) rad toward ``w`` (n, 3) (unit, ⟂ ``v``),
     from the camera centre ``C`` (3,), ∩ the fan plane through ``apex`` (3,) with normal
     ``n_rec`` (3,): the points (n, 3), m."""
     vv = v * np.cos(delta)[:, None] + w * np.sin(delta)[:, None]
     t = ((apex - C) @ n_rec) / (vv @ n_rec)
-    return C + t[:, None] * vv
+    q: np.ndarray = C + t[:, None] * vv
+    return q
 
 
-def _scan_profile(scene, T_body_head, T_head_laser, T_head_cam, d_laser, R_tilt, cos_max, rng,
-                  sigma_theta_rad: float, noise: bool, range_scale: float):
+def _scan_profile(scene: MeshRaycaster, T_body_head: np.ndarray, T_head_laser: np.ndarray, T_head_cam: np.ndarray,
+                  d_laser: np.ndarray, R_tilt: np.ndarray, cos_max: float, rng: np.random.Generator,
+                  sigma_theta_rad: float, noise: bool, range_scale: float) -> dict[str, np.ndarray] | None:
     """One profile at the head pose ``T_body_head`` (4, 4) (module docstring, 2–4).
 
     ``d_laser`` (S, 3) are the fan's rays in the laser frame; ``R_tilt`` (3, 3) the error of the
@@ -141,20 +154,21 @@ def _scan_profile(scene, T_body_head, T_head_laser, T_head_cam, d_laser, R_tilt,
             "row": idx.astype(float), "inc": np.arccos(np.clip(cos_i[idx], -1.0, 1.0))}
 
 
-def _assemble_scan(out: dict, rng, outlier_fraction: float, T_jb, angles) -> SyntheticScan:
+def _assemble_scan(out: dict[str, list[np.ndarray]], rng: np.random.Generator, outlier_fraction: float,
+                   T_jb: np.ndarray, angles: np.ndarray) -> SyntheticScan:
     """The scan from the profiles' lists in ``out`` (``xyz``, ``true``, ``obj``, ``sigma``,
     ``range``, ``frame``, ``row``, ``inc``), with ``outlier_fraction`` of the points moved along
     their ray from the body origin by U(−0.2, 0.2) m (two draws from ``rng``, after the noise)."""
     if not out["xyz"]:
         z = np.zeros(0)
-        cloud = {"xyz": np.zeros((0, 3)), "sigma_m": z, "range_m": z, "frame": z.astype(np.int32),
+        cloud: dict[str, np.ndarray] = {"xyz": np.zeros((0, 3)), "sigma_m": z, "range_m": z, "frame": z.astype(np.int32),
                  "row_px": z, "incidence_rad": z, "intensity": z}
         return SyntheticScan(cloud, np.zeros((0, 3)), z.astype(int), T_jb, angles)
-    xyz = np.concatenate(out["xyz"])
+    xyz: np.ndarray = np.concatenate(out["xyz"])
     rng_all = np.concatenate(out["range"])
     inc = np.concatenate(out["inc"])
     if outlier_fraction > 0:
-        m = rng.random(xyz.shape[0]) < outlier_fraction
+        m = cast("np.ndarray", rng.random(xyz.shape[0]) < outlier_fraction)      # shape[0] types as Any
         u = xyz[m] / np.linalg.norm(xyz[m], axis=1, keepdims=True)
         xyz[m] = xyz[m] + u * rng.uniform(-0.2, 0.2, (int(m.sum()), 1))
     cloud = {"xyz": xyz, "sigma_m": np.concatenate(out["sigma"]), "range_m": rng_all,
@@ -163,7 +177,8 @@ def _assemble_scan(out: dict, rng, outlier_fraction: float, T_jb, angles) -> Syn
     return SyntheticScan(cloud, np.concatenate(out["true"]), np.concatenate(out["obj"]), T_jb, angles)
 
 
-def simulate_jig_scan(jig, *, T_jig_body=None, sector_deg=(-80.0, 76.0), step_deg: float = 0.2,
+def simulate_jig_scan(jig: JigModel, *, T_jig_body: ArrayLike | None = None,
+                      sector_deg: tuple[float, float] = (-80.0, 76.0), step_deg: float = 0.2,
                       sample_deg: float = 0.104, fan_half_angle_deg: float = 25.0,
                       sigma_theta_rad: float = DEFAULT_SIGMA_THETA_RAD, fan_tilt_deg: float = 0.0,
                       range_scale: float = 1.0, max_incidence_deg: float = 85.0, device: str = "uls100",
@@ -223,7 +238,7 @@ def simulate_jig_scan(jig, *, T_jig_body=None, sector_deg=(-80.0, 76.0), step_de
     T_head_cam, T_head_laser = dev.T_head_cam, dev.T_head_laser
     cos_max = np.cos(np.radians(max_incidence_deg))
 
-    out = {k: [] for k in ("xyz", "true", "obj", "sigma", "range", "frame", "row", "inc")}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "true", "obj", "sigma", "range", "frame", "row", "inc")}
     for k, th in enumerate(angles):
         prof = _scan_profile(scene, kin.T_body_head(th), T_head_laser, T_head_cam, d_laser, R_tilt, cos_max, rng,
                              sigma_theta_rad, noise, range_scale)

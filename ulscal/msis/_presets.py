@@ -3,10 +3,18 @@ itself, with some fields replaced — bad names and bad fields are the stage's t
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import replace
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_P = TypeVar("_P", bound="DataclassInstance")
 
 
-def preset_with(presets: dict, preset, overrides: dict, cls: type, error: type, what: str):
+def preset_with(presets: Mapping[str, _P], preset: _P | str, overrides: dict[str, Any], cls: type[_P],
+                error: type[Exception], what: str) -> _P:
     """``presets[preset]`` (or ``preset`` itself when it is a ``cls``) with ``overrides`` replaced.
 
     Raises

@@ -37,6 +37,8 @@ and ADspan; 0..80 dB for a MiniKing driver's 8-bit data).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import json
 import math
 import zipfile
@@ -48,6 +50,10 @@ import numpy as np
 from ulscal.errors import UlscalError
 from ulscal.geometry.polar import cartesian_from_polar
 from ulscal.geometry.se2 import wrap_angle
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "MsisError",
@@ -101,7 +107,7 @@ class SonarInfo:
     bearing_offset_rad: float = 0.0
     source: str = ""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.mounting not in ("upright", "inverted"):
             raise BeamsFormatError(f"mounting must be 'upright' or 'inverted', got {self.mounting!r}")
 
@@ -160,7 +166,7 @@ class Beams:
     sound_speed_m_s: float = NOMINAL_SOUND_SPEED_M_S
     info: SonarInfo = field(default_factory=SonarInfo)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         inten = np.asarray(self.intensity)
         if inten.ndim != 2:
             raise BeamsFormatError(f"intensity must be (N, B), got shape {inten.shape}")
@@ -224,14 +230,15 @@ class Beams:
         scale = (self.db_span / float((1 << self.bits) - 1)).astype(np.float32)
         out = self.intensity.astype(np.float32) * scale[:, None] + self.db_low.astype(np.float32)[:, None]
         out[self.valid_bins == 0] = 0.0
-        return out
+        db: np.ndarray = out
+        return db
 
     @property
     def valid_bins(self) -> np.ndarray:
         """(N, B) bool: bin recorded."""
         return np.arange(self.max_bins)[None, :] < self.n_bins[:, None]
 
-    def bin_range_m(self, beam=None) -> np.ndarray:
+    def bin_range_m(self, beam: int | slice | np.ndarray | None = None) -> np.ndarray:
         """Range of each bin's centre, m: ``(i + ½)·δr`` (module doc).
 
         Parameters
@@ -247,7 +254,7 @@ class Beams:
         dr = self.bin_length_m if beam is None else self.bin_length_m[beam]
         return np.asarray(dr)[..., None] * i if np.ndim(dr) else float(dr) * i
 
-    def points_sonar(self, beam_idx, bin_idx) -> np.ndarray:
+    def points_sonar(self, beam_idx: ArrayLike, bin_idx: ArrayLike) -> np.ndarray:
         """Sonar-frame points (..., 2), m, of bins ``bin_idx`` on beams ``beam_idx`` (broadcast)."""
         beam_idx = np.asarray(beam_idx)
         r = (np.asarray(bin_idx) + 0.5) * self.bin_length_m[beam_idx]
@@ -263,7 +270,7 @@ class Beams:
         return float(1.0 / np.median(dt)) if dt.size else float("nan")
 
     # ---- new Beams from this one -----------------------------------------------------------
-    def select(self, idx) -> "Beams":
+    def select(self, idx: slice | ArrayLike) -> "Beams":
         """The beams at ``idx`` (slice, index array or boolean mask), as a new `Beams`."""
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         for name in (*_PER_BEAM_FLOAT, "intensity", "n_bins"):
@@ -289,7 +296,7 @@ class Beams:
         return replace(self, info=replace(self.info, mounting=mounting, bearing_offset_rad=off))
 
     # ---- storage ---------------------------------------------------------------------------
-    def save(self, path) -> Path:
+    def save(self, path: StrPath) -> Path:
         """Write to a ``.npz`` file (atomically); `Beams.load` reads it back bit-exact."""
         from ulscal.io.files import atomic_output, to_plain
 
@@ -303,7 +310,7 @@ class Beams:
         return path
 
     @classmethod
-    def load(cls, path) -> "Beams":
+    def load(cls, path: StrPath) -> "Beams":
         """Read a file written by `Beams.save`."""
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -352,7 +359,7 @@ class Revolutions:
 
     start: np.ndarray
     stop: np.ndarray
-    kind: tuple
+    kind: tuple[Any, ...]
     direction: np.ndarray
     span_rad: np.ndarray
     mode: str
@@ -411,27 +418,30 @@ def split_revolutions(beams: Beams) -> Revolutions:
         travel = np.abs(a - a[0])
         k = np.floor(travel / TWO_PI + 1e-9).astype(int)
         # a beam belongs to turn k; turn k is full when some later beam belongs to turn k+1
-        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        starts: np.ndarray = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
         stops = np.r_[starts[1:], n]
         span = np.array([abs(a[e - 1] - a[s0]) for s0, e in zip(starts, stops)])
         # the last turn is full too when it covers the circle (its last beam one step short of 2π)
-        kinds = tuple("full" if i < len(starts) - 1 or span[i] >= TWO_PI - 1.5 * step else "partial"
+        kinds: tuple[str, ...] = tuple("full" if i < len(starts) - 1 or span[i] >= TWO_PI - 1.5 * step else "partial"
                       for i in range(len(starts)))
         return Revolutions(starts, stops, kinds, np.full(len(starts), direction), span, "continuous")
     bounds = [0, *turning, n - 1]
-    starts, stops, dirs, spans = [], [], [], []
+    starts_l: list[int] = []
+    stops_l: list[int] = []
+    dirs_l: list[int] = []
+    spans_l: list[float] = []
     for i in range(len(bounds) - 1):
         s0, e = bounds[i], bounds[i + 1]
         first = s0 if i == 0 else s0 + 1
-        starts.append(first)
-        stops.append(e + 1)
-        dirs.append(1 if a[e] >= a[s0] else -1)
-        spans.append(abs(a[e] - a[first]))
-    spans = np.asarray(spans)
+        starts_l.append(first)
+        stops_l.append(e + 1)
+        dirs_l.append(1 if a[e] >= a[s0] else -1)
+        spans_l.append(abs(a[e] - a[first]))
+    spans = np.asarray(spans_l)
     inner = spans[1:-1] if len(spans) > 2 else spans
     ref = float(np.median(inner))
-    kinds = []
+    kinds_l: list[str] = []
     for i, sp in enumerate(spans):
         edge = i in (0, len(spans) - 1)
-        kinds.append("partial" if edge and sp < ref - 1.5 * step else "sweep")
-    return Revolutions(np.asarray(starts), np.asarray(stops), tuple(kinds), np.asarray(dirs), spans, "sector")
+        kinds_l.append("partial" if edge and sp < ref - 1.5 * step else "sweep")
+    return Revolutions(np.asarray(starts_l), np.asarray(stops_l), tuple(kinds_l), np.asarray(dirs_l), spans, "sector")

@@ -73,6 +73,15 @@ make the frame the world; a static vehicle keeps the sonar frame for every revol
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    from numpy.typing import ArrayLike
+    from ulscal.msis.poses import Poses
+
+
 import functools
 import math
 from dataclasses import dataclass, field, replace
@@ -201,7 +210,8 @@ class ScanPoints:
     @functools.cached_property
     def spread_m(self) -> np.ndarray:
         """(M,) ``sqrt(tr Σ_p)`` of each point, m (the RANSAC thresholds' unit)."""
-        return np.sqrt(np.trace(self.cov_frame_m2, axis1=1, axis2=2))
+        spread: np.ndarray = np.sqrt(np.trace(self.cov_frame_m2, axis1=1, axis2=2))
+        return spread
 
     @property
     def frame(self) -> str:
@@ -216,9 +226,9 @@ def _step_rad(beams: Beams) -> float:
     return float(np.median(d)) if d.size else 0.0
 
 
-def scan_points(beams: Beams, returns: Returns, *, poses=None, x_vehicle_sonar=(0.0, 0.0, 0.0),
-                centre_time_s: float | None = None, noise: PointNoise | None = None, closed: bool | None = None,
-                run_id=None) -> ScanPoints:
+def scan_points(beams: Beams, returns: Returns, *, poses: Poses | None = None,
+                x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0), centre_time_s: float | None = None, noise: PointNoise | None = None, closed: bool | None = None,
+                run_id: ArrayLike | None = None) -> ScanPoints:
     """Points of ``returns`` (of ``beams``) in the frame of the sonar at the scan's central time.
 
     Parameters
@@ -346,7 +356,7 @@ class CornerParams:
     min_fit_excess_db: float = 0.0
     seed: int = 0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.mode not in ("paper", "refined"):
             raise CornerError(f"mode must be 'paper' or 'refined', got {self.mode!r}")
         if int(self.window) != self.window or self.window < 3 or self.window % 2 == 0:
@@ -363,7 +373,7 @@ class CornerParams:
 CORNER_PRESETS = {"paper": CornerParams(mode="paper", max_dis_m=4.0), "refined": CornerParams()}
 
 
-def corner_params(preset="refined", **overrides) -> CornerParams:
+def corner_params(preset: CornerParams | str = "refined", **overrides: Any) -> CornerParams:
     """A preset of `CORNER_PRESETS` (or a `CornerParams`) with fields changed."""
     return preset_with(CORNER_PRESETS, preset, overrides, CornerParams, CornerError, "corner")
 
@@ -441,7 +451,7 @@ class CornerSet:
     def __len__(self) -> int:
         return int(self.xy_m.shape[0])
 
-    def select(self, idx) -> "CornerSet":
+    def select(self, idx: ArrayLike) -> "CornerSet":
         return replace(self, **{c: getattr(self, c)[idx] for c in self._COLUMNS})
 
     def in_world(self, *, pose_uncertainty: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -469,7 +479,8 @@ class CornerSet:
                    n_candidates=n_candidates, why=why)
 
 
-def _window_geometry(P: np.ndarray, h: int, closed: bool):
+def _window_geometry(P: np.ndarray, h: int, closed: bool
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every window's pairs at once: centres (K,), angles (K, h) rad, dis(i, j) (K, h) m, leg
     lengths (K, h), and the indices I, J (K, h) of the pairs m = 1..h."""
     M = P.shape[0]
@@ -491,7 +502,7 @@ def _window_geometry(P: np.ndarray, h: int, closed: bool):
     return centres, theta, dis, ok, I, J
 
 
-def _candidate_groups(centres: np.ndarray, passed: np.ndarray, M: int, closed: bool, gap: int) -> list:
+def _candidate_groups(centres: np.ndarray, passed: np.ndarray, M: int, closed: bool, gap: int) -> list[np.ndarray]:
     """Runs of passing windows along the sequence (passing centres at most ``gap`` apart; a closed
     sequence joins its ends), each as indices into ``centres``."""
     idx = np.flatnonzero(passed)
@@ -505,7 +516,8 @@ def _candidate_groups(centres: np.ndarray, passed: np.ndarray, M: int, closed: b
     return [idx[gid == g] for g in np.unique(gid)]
 
 
-def _suppress_runs(centres: np.ndarray, passed: np.ndarray, score: np.ndarray, M: int, closed: bool, gap: int):
+def _suppress_runs(centres: np.ndarray, passed: np.ndarray, score: np.ndarray, M: int, closed: bool,
+                   gap: int) -> np.ndarray:
     """Indices (into ``centres``) of the best-scoring window of each run of passing windows."""
     groups = _candidate_groups(centres, passed, M, closed, gap)
     return np.asarray([g[np.argmax(score[g])] for g in groups], dtype=np.int64)
@@ -542,7 +554,8 @@ def _paper(pts: ScanPoints, p: CornerParams) -> CornerSet:
     return _nms(cs, p.nms_radius_m)
 
 
-def _finish(pts, xy, cov, angle, orient, support, score, seq_idx, walls, mode, n_cand) -> CornerSet:
+def _finish(pts: ScanPoints, xy: np.ndarray, cov: ArrayLike, angle: ArrayLike, orient: np.ndarray, support: ArrayLike,
+            score: ArrayLike, seq_idx: np.ndarray, walls: ArrayLike, mode: str, n_cand: int) -> CornerSet:
     """A CornerSet from per-corner arrays (seq_idx: the centre points in the sequence)."""
     xs = pts.x_frame_sonar[seq_idx]
     xy_sonar = oplus_point(ominus(xs), xy) if len(seq_idx) else np.zeros((0, 2))
@@ -572,12 +585,11 @@ def _nms(cs: CornerSet, radius_m: float) -> CornerSet:
     if len(cs) < 2:
         return cs
     order = np.lexsort((np.trace(cs.cov_m2, axis1=1, axis2=2), -cs.score))
-    keep = []
+    keep: list[int] = []
     for i in order:
         if all(np.hypot(*(cs.xy_m[i] - cs.xy_m[j])) > radius_m for j in keep):
             keep.append(i)
-    keep = np.sort(np.asarray(keep, dtype=np.int64))
-    return cs.select(keep)
+    return cs.select(np.sort(np.asarray(keep, dtype=np.int64)))
 
 
 # ------------------------------------------------------------------------------------------ refinement
@@ -588,7 +600,7 @@ class _Rejected:
 
     __slots__ = ("code", "text")
 
-    def __init__(self, code: str, text: str):
+    def __init__(self, code: str, text: str) -> None:
         self.code, self.text = code, text
 
     def __repr__(self) -> str:
@@ -600,16 +612,17 @@ _REASONS = {"few": "too few wall points", "nowall": "no wall fitted", "grazing":
             "angle": "an angle outside the band", "range": "a corner beyond the range"}
 
 
-def _summarise(reasons: list) -> str:
+def _summarise(reasons: list[_Rejected]) -> str:
     """``3 × too few wall points (e.g. …); 1 × …``, most frequent first."""
-    by = {}
+    by: dict[str, list[str]] = {}
     for r in reasons:
         by.setdefault(r.code, []).append(r.text)
     parts = [f"{len(v)} × {_REASONS.get(c, c)} (e.g. {v[0]})" for c, v in sorted(by.items(), key=lambda kv: -len(kv[1]))]
     return "; ".join(parts)
 
 
-def _sides(pts: ScanPoints, seeds: np.ndarray, direction: int, n: int, respect_runs: bool):
+def _sides(pts: ScanPoints, seeds: np.ndarray, direction: int, n: int,
+           respect_runs: bool) -> tuple[np.ndarray, np.ndarray]:
     """Sequence indices (S, n) of up to ``n`` points from each seed (exclusive) in ``direction``,
     and which exist (S, n)."""
     M = len(pts)
@@ -634,7 +647,7 @@ def _masked_median(x: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.where(n > 0, 0.5 * (v[r, lo] + v[r, np.minimum(hi, x.shape[1] - 1)]), np.nan)
 
 
-def _tls(P: np.ndarray, m: np.ndarray) -> dict:
+def _tls(P: np.ndarray, m: np.ndarray) -> dict[str, Any]:
     """Total-least-squares lines (`ulscal.geometry.line2d.fit_line_2d`, batched) through the points
     ``P`` (G, L, 2) where ``m`` (G, L)."""
     w = m.astype(np.float64)
@@ -651,10 +664,11 @@ def _tls(P: np.ndarray, m: np.ndarray) -> dict:
             "lam_n": np.maximum(0.5 * (sxx + syy) - root, 0.0)}
 
 
-def _spacing_m(pts: ScanPoints, r_m, cos_inc):
+def _spacing_m(pts: ScanPoints, r_m: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
     """Expected spacing of consecutive points along a wall at range ``r_m`` and incidence
     ``acos(cos_inc)``: a beam step plus twice the bearing noise, stretched by the obliquity."""
-    return r_m * (pts.step_rad + 2.0 * pts.sigma_bearing_rad) / np.maximum(cos_inc, 0.1)
+    spacing: np.ndarray = r_m * (pts.step_rad + 2.0 * pts.sigma_bearing_rad) / np.maximum(cos_inc, 0.1)
+    return spacing
 
 
 def _cos_incidence(pts: ScanPoints, idx: np.ndarray, m: np.ndarray, normal: np.ndarray) -> np.ndarray:
@@ -665,7 +679,7 @@ def _cos_incidence(pts: ScanPoints, idx: np.ndarray, m: np.ndarray, normal: np.n
     return _masked_median(cos, m)
 
 
-def _fit_walls(pts: ScanPoints, idx: np.ndarray, use: np.ndarray, p: CornerParams) -> dict:
+def _fit_walls(pts: ScanPoints, idx: np.ndarray, use: np.ndarray, p: CornerParams) -> dict[str, Any]:
     """Walls through the points ``idx`` (G, L), ordered from each seed outward, where ``use``:
     exhaustive two-point consensus, one re-selection, inliers contiguous from the seed, cut at
     the first gap, refitted. Returns the lines, the inlier mask (G, L) and a reason code ("" ok)."""
@@ -724,7 +738,7 @@ def _fit_walls(pts: ScanPoints, idx: np.ndarray, use: np.ndarray, p: CornerParam
     return line
 
 
-def _wall_cov(pts: ScanPoints, w: dict, inflate: bool) -> np.ndarray:
+def _wall_cov(pts: ScanPoints, w: dict[str, Any], inflate: bool) -> np.ndarray:
     """(G, 2, 2) covariance of each wall's ``(φ, d)`` from its points' covariances (first order,
     `ulscal.geometry.line2d.line_2d_param_jacobian`, batched), inflated by ``χ²/dof`` > 1."""
     P = pts.p_frame_m[w["idx"]]
@@ -743,10 +757,11 @@ def _wall_cov(pts: ScanPoints, w: dict, inflate: bool) -> np.ndarray:
     chi2_dof = (m * r * r / var_perp).sum(1) / np.maximum(w["n"] - 2.0, 1.0)
     if inflate:
         cov = cov * np.maximum(chi2_dof, 1.0)[:, None, None]
-    return cov
+    out: np.ndarray = cov
+    return out
 
 
-def _refine(pts: ScanPoints, seeds: np.ndarray, p: CornerParams) -> dict:
+def _refine(pts: ScanPoints, seeds: np.ndarray, p: CornerParams) -> dict[str, Any]:
     """Refine the candidates at sequence indices ``seeds`` (S,) all at once (module doc, steps 2–4)."""
     S = seeds.size
     P = pts.p_frame_m
@@ -761,7 +776,7 @@ def _refine(pts: ScanPoints, seeds: np.ndarray, p: CornerParams) -> dict:
     base = valid & (pts.excess_db[idx] >= p.min_fit_excess_db)
     min_sin = math.sin(math.radians(20.0))
 
-    def fit(corner_dir):
+    def fit(corner_dir: np.ndarray) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray]:
         cd = np.concatenate([corner_dir, corner_dir])
         w = _fit_walls(pts, idx, base & (np.abs(wrap_angle(ang - cd[:, None])) >= guard), p)
         c, J, ok = intersect_lines_2d(w["phi"][:S], w["d"][:S], w["phi"][S:], w["d"][S:], min_sin=min_sin)
@@ -935,7 +950,7 @@ PIPELINE_PRESETS = {
 }
 
 
-def pipeline_params(preset="adaptive", **overrides) -> PipelineParams:
+def pipeline_params(preset: PipelineParams | str = "adaptive", **overrides: Any) -> PipelineParams:
     """A preset of `PIPELINE_PRESETS` (or a `PipelineParams`) with fields changed."""
     base = preset if isinstance(preset, PipelineParams) else PIPELINE_PRESETS.get(str(preset))
     if base is None:
@@ -970,8 +985,8 @@ class ScanCorners:
     corners: CornerSet
 
 
-def detect_scan_corners(beams: Beams, params: PipelineParams | str = "adaptive", *, poses=None,
-                        x_vehicle_sonar=(0.0, 0.0, 0.0), closed: bool | None = None, index: int = 0,
+def detect_scan_corners(beams: Beams, params: PipelineParams | str = "adaptive", *, poses: Poses | None = None,
+                        x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0), closed: bool | None = None, index: int = 0,
                         beam_slice: slice | None = None) -> ScanCorners:
     """Segment, despike, place and detect the corners of one scan (a revolution or a sweep).
 
@@ -1051,14 +1066,15 @@ class CornerMap:
     cov_m2: np.ndarray
     angle_rad: np.ndarray
     n_seen: np.ndarray
-    scans: tuple
-    observation_landmark: tuple
+    scans: tuple[Any, ...]
+    observation_landmark: tuple[Any, ...]
 
     def __len__(self) -> int:
         return int(self.xy_m.shape[0])
 
 
-def match_corners(xy_a, cov_a, xy_b, cov_b, *, max_distance_m: float = 0.5, gate_chi2: float = CHI2_2DOF_99):
+def match_corners(xy_a: ArrayLike, cov_a: ArrayLike, xy_b: ArrayLike, cov_b: ArrayLike, *, max_distance_m: float = 0.5,
+                  gate_chi2: float = CHI2_2DOF_99) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Optimal one-to-one matching of two sets of corners in one frame.
 
     Parameters
@@ -1106,7 +1122,7 @@ def match_corners(xy_a, cov_a, xy_b, cov_b, *, max_distance_m: float = 0.5, gate
 MAP_MODEL_SIGMA_M = 0.15
 
 
-def build_corner_map(corner_sets, *, max_distance_m: float = 0.5, gate_chi2: float = CHI2_2DOF_99,
+def build_corner_map(corner_sets: Iterable[CornerSet], *, max_distance_m: float = 0.5, gate_chi2: float = CHI2_2DOF_99,
                      model_sigma_m: float = MAP_MODEL_SIGMA_M) -> CornerMap:
     """Landmarks from the corners of successive scans (module doc).
 
@@ -1124,8 +1140,11 @@ def build_corner_map(corner_sets, *, max_distance_m: float = 0.5, gate_chi2: flo
     -------
     CornerMap
     """
-    xy, cov, ang, seen = [], [], [], []
-    obs = []
+    xy: list[np.ndarray] = []
+    cov: list[np.ndarray] = []
+    ang: list[list[float]] = []
+    seen: list[list[int]] = []
+    obs: list[np.ndarray] = []
     q = float(model_sigma_m) ** 2 * np.eye(2)
     for s, cs in enumerate(corner_sets):
         cxy, ccov, _ = cs.in_world()
@@ -1171,7 +1190,7 @@ class CornerRun:
         ``"continuous"`` or ``"sector"``.
     """
 
-    scans: tuple
+    scans: tuple[Any, ...]
     map: CornerMap
     params: PipelineParams
     static: bool
@@ -1179,8 +1198,9 @@ class CornerRun:
     mode: str
 
 
-def run_corners(beams: Beams, params: PipelineParams | str = "adaptive", *, poses=None,
-                x_vehicle_sonar=(0.0, 0.0, 0.0), scans="full", max_match_m: float = 0.5) -> CornerRun:
+def run_corners(beams: Beams, params: PipelineParams | str = "adaptive", *, poses: Poses | None = None,
+                x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0), scans: str | int = "full",
+                max_match_m: float = 0.5) -> CornerRun:
     """Corners of every selected scan of a recording, and the map of those found again.
 
     Parameters

@@ -37,6 +37,8 @@ is the world frame).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import csv
 import math
 from dataclasses import dataclass
@@ -47,6 +49,10 @@ import numpy as np
 from ulscal.geometry.se2 import ominus, ominus_jacobian, oplus, oplus_jacobians, wrap_angle
 from ulscal.msis.beams import MsisError
 from ulscal.msis.poses import PoseCoverageError, Poses, read_poses_csv
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
 
 __all__ = ["NavError", "EkfNoise", "DeadReckoningTrack", "ekf_dead_reckoning", "dead_reckoning_from_log",
            "static_track", "track_from_poses", "read_nav_csv", "write_dvl_csv", "check_covers", "N_STATE"]
@@ -93,7 +99,7 @@ class EkfNoise:
     yaw_rate_sigma_rad_s: float = 0.2
     sigma_xy0_m: float = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("dvl_sigma_m_s", "dvl_bias_sigma_m_s", "compass_sigma_rad", "compass_bias_sigma_rad",
                      "yaw_accel_sigma_rad_s2", "yaw_rate_sigma_rad_s", "sigma_xy0_m"):
             v = getattr(self, name)
@@ -138,13 +144,14 @@ class DeadReckoningTrack:
         """The vehicle poses ``x_world_vehicle`` (M, 3) with their 3×3 covariances."""
         return Poses(self.time_s, self.state[:, :3], self.cov[:, :3, :3])
 
-    def covers(self, t_s) -> bool:
+    def covers(self, t_s: ArrayLike) -> bool:
         return self.poses().covers(t_s)
 
     def _index(self, t: float) -> int:
         return int(np.clip(np.argmin(np.abs(self.time_s - t)), 0, len(self) - 1))
 
-    def relative(self, t_a_s: float, t_b_s: float, x_vehicle_sonar=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    def relative(self, t_a_s: float, t_b_s: float, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0)
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """Relative pose of the sonar at ``t_b`` in the sonar frame at ``t_a``, and its covariance.
 
         ``x_ab = ⊖ (x_wv(t_a) ⊕ m) ⊕ (x_wv(t_b) ⊕ m)`` with ``m = x_vehicle_sonar``; the means are
@@ -196,7 +203,7 @@ class DeadReckoningTrack:
         return x_ss, 0.5 * (c + c.T)
 
 
-def _predict_jacobian(s, u, dt):
+def _predict_jacobian(s: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """F (7×7) and the predicted state for one step with mean body velocity ``u`` (2,)."""
     th, w = s[_T], s[_W]
     phi = th + 0.5 * w * dt
@@ -217,7 +224,8 @@ def _predict_jacobian(s, u, dt):
     return out, F
 
 
-def ekf_dead_reckoning(time_s, u_m_s, v_m_s, heading_rad, *, xy0_m=(0.0, 0.0), noise: EkfNoise | None = None
+def ekf_dead_reckoning(time_s: ArrayLike, u_m_s: ArrayLike, v_m_s: ArrayLike, heading_rad: ArrayLike, *,
+                       xy0_m: tuple[float, float] = (0.0, 0.0), noise: EkfNoise | None = None
                        ) -> DeadReckoningTrack:
     """Fuse DVL body velocities and compass headings into poses with covariance (module doc).
 
@@ -267,7 +275,7 @@ def ekf_dead_reckoning(time_s, u_m_s, v_m_s, heading_rad, *, xy0_m=(0.0, 0.0), n
     q = nz.yaw_accel_sigma_rad_s2 ** 2
     qv = nz.dvl_sigma_m_s ** 2
 
-    def update(s, p, zk):
+    def update(s: np.ndarray, p: np.ndarray, zk: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         innov = float(wrap_angle(zk - s[_T] - s[_B]))
         ph = p @ H
         sk = float(H @ ph) + r
@@ -298,7 +306,7 @@ def ekf_dead_reckoning(time_s, u_m_s, v_m_s, heading_rad, *, xy0_m=(0.0, 0.0), n
     return DeadReckoningTrack(t, S, P, A, "ekf")
 
 
-def dead_reckoning_from_log(log: dict, *, xy0_m=(0.0, 0.0), noise: EkfNoise | None = None) -> DeadReckoningTrack:
+def dead_reckoning_from_log(log: dict[str, Any], *, xy0_m: tuple[float, float] = (0.0, 0.0), noise: EkfNoise | None = None) -> DeadReckoningTrack:
     """`ekf_dead_reckoning` on a sensor log ``{"time_s", "u_m_s", "v_m_s", "heading_rad"}`` — the
     simulator's ``SimResult.dvl`` or `read_nav_csv` of a DVL file."""
     try:
@@ -308,7 +316,7 @@ def dead_reckoning_from_log(log: dict, *, xy0_m=(0.0, 0.0), noise: EkfNoise | No
         raise NavError(f"a DVL/compass log needs time_s, u_m_s, v_m_s and heading_rad; {e} is missing") from None
 
 
-def static_track(t0_s: float, t1_s: float, x_world_vehicle=(0.0, 0.0, 0.0)) -> DeadReckoningTrack:
+def static_track(t0_s: float, t1_s: float, x_world_vehicle: ArrayLike = (0.0, 0.0, 0.0)) -> DeadReckoningTrack:
     """A vehicle that does not move over ``[t0_s, t1_s]`` (a recording without navigation): zero
     covariance, the relative pose of any two times is exactly zero."""
     t = np.array([float(t0_s), max(float(t1_s), float(t0_s) + 1e-6)])
@@ -318,7 +326,8 @@ def static_track(t0_s: float, t1_s: float, x_world_vehicle=(0.0, 0.0, 0.0)) -> D
                               "static")
 
 
-def track_from_poses(poses: Poses, *, default_sigma=(0.05, 0.05, math.radians(1.0))) -> DeadReckoningTrack:
+def track_from_poses(poses: Poses, *, default_sigma: tuple[float, float, float] = (0.05, 0.05, math.radians(1.0))
+                     ) -> DeadReckoningTrack:
     """A track from a pose file (no sensor samples): the poses as given; each pose's covariance
     from the file, else ``default_sigma`` (m, m, rad) per axis. Nothing is known of their
     correlation, so the errors of two samples are taken as independent (``A_k = 0``): the
@@ -338,7 +347,8 @@ def track_from_poses(poses: Poses, *, default_sigma=(0.05, 0.05, math.radians(1.
 _DVL_COLUMNS = ("time_s", "u_m_s", "v_m_s", "heading_rad")
 
 
-def read_nav_csv(path, *, noise: EkfNoise | None = None, xy0_m=(0.0, 0.0)) -> DeadReckoningTrack:
+def read_nav_csv(path: StrPath, *, noise: EkfNoise | None = None, xy0_m: tuple[float, float] = (0.0, 0.0)
+                 ) -> DeadReckoningTrack:
     """Read a navigation file: a DVL/compass log (``time_s,u_m_s,v_m_s,heading_rad``: fused by the
     EKF) or a pose file (``time_s,x_m,y_m,theta_rad[,var_*]``, `ulscal.msis.poses`).
 
@@ -379,7 +389,7 @@ def read_nav_csv(path, *, noise: EkfNoise | None = None, xy0_m=(0.0, 0.0)) -> De
                    f"time_s,x_m,y_m,theta_rad (poses); found {','.join(head)}")
 
 
-def write_dvl_csv(path, log: dict) -> Path:
+def write_dvl_csv(path: StrPath, log: dict[str, Any]) -> Path:
     """Write a DVL/compass log (the simulator's ``SimResult.dvl``) readable by `read_nav_csv`."""
     from ulscal.io.files import atomic_write_text
 
@@ -391,7 +401,7 @@ def write_dvl_csv(path, log: dict) -> Path:
     return Path(path)
 
 
-def check_covers(track: DeadReckoningTrack, t_s, what: str) -> None:
+def check_covers(track: DeadReckoningTrack, t_s: ArrayLike, what: str) -> None:
     """Raise `PoseCoverageError` if ``track`` does not cover the times ``t_s`` of ``what``."""
     t = np.asarray(t_s, dtype=np.float64)
     if track.static or track.covers(t):

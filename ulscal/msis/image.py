@@ -36,11 +36,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ulscal.geometry.se2 import ominus, oplus
 from ulscal.msis.beams import Beams, MsisError
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
+
+    from ulscal.msis.poses import Poses
 
 __all__ = ["ImageError", "AcousticImage", "cartesian_image", "polar_image", "beam_poses_in_frame"]
 
@@ -88,17 +96,17 @@ class AcousticImage:
         r = self.resolution_m
         return (self.y_min_m - r / 2, self.y_min_m + (w - 0.5) * r, self.x_max_m - (h - 0.5) * r, self.x_max_m + r / 2)
 
-    def xy_from_rc(self, rc) -> np.ndarray:
+    def xy_from_rc(self, rc: ArrayLike) -> np.ndarray:
         """Image-frame points (..., 2) of pixel coordinates (..., 2) ``(row, col)`` (sub-pixel allowed)."""
         rc = np.asarray(rc, dtype=np.float64)
         return np.stack([self.x_max_m - rc[..., 0] * self.resolution_m, self.y_min_m + rc[..., 1] * self.resolution_m], -1)
 
-    def rc_from_xy(self, p) -> np.ndarray:
+    def rc_from_xy(self, p: ArrayLike) -> np.ndarray:
         """Pixel coordinates (..., 2) ``(row, col)`` of image-frame points (..., 2), m."""
         p = np.asarray(p, dtype=np.float64)
         return np.stack([(self.x_max_m - p[..., 0]) / self.resolution_m, (p[..., 1] - self.y_min_m) / self.resolution_m], -1)
 
-    def lookup(self, p, *, outside: float = float("nan")) -> np.ndarray:
+    def lookup(self, p: ArrayLike, *, outside: float = float("nan")) -> np.ndarray:
         """Bilinear look-up of the image (dB) at image-frame points (..., 2); ``outside`` off the image
         or where a neighbour is empty."""
         rc = self.rc_from_xy(p)
@@ -131,8 +139,8 @@ def polar_image(beams: Beams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return img, beams.bearing_rad, beams.bin_range_m()
 
 
-def beam_poses_in_frame(beams: Beams, poses=None, *, x_vehicle_sonar=(0.0, 0.0, 0.0),
-                        centre_time_s: float | None = None):
+def beam_poses_in_frame(beams: Beams, poses: Poses | None = None, *, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0),
+                        centre_time_s: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Each beam's sonar pose in the frame of the sonar at the central time (seed 001 eq. 4).
 
     Returns
@@ -156,10 +164,12 @@ def beam_poses_in_frame(beams: Beams, poses=None, *, x_vehicle_sonar=(0.0, 0.0, 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     """Angles wrapped to [-π, π) (internal: the sign at exactly ±π does not matter here)."""
-    return np.mod(a + math.pi, TWO_PI) - math.pi
+    wrapped: np.ndarray = np.mod(a + math.pi, TWO_PI) - math.pi
+    return wrapped
 
 
-def _sector_box(phs: np.ndarray, origin: np.ndarray, r_max: float, margin_rad: float):
+def _sector_box(phs: np.ndarray, origin: np.ndarray, r_max: float,
+                margin_rad: float) -> tuple[float, float, float, float]:
     """Bounding box ``(x_lo, x_hi, y_lo, y_hi)`` of a sector's wedge (bearings ``phs`` sorted in
     [0, 2π), beam origins ``origin`` (N, 2)); the sector is the complement of the widest gap."""
     gaps = np.diff(np.r_[phs, phs[0] + TWO_PI])
@@ -216,7 +226,8 @@ class _BeamLookup:
 
     def neighbour(self, js: np.ndarray, dj: int) -> np.ndarray:
         """Sorted index ``js + dj``: wrapped around a full turn, clipped to the ends of a sector."""
-        return (js + dj) % self.n if self.full else np.clip(js + dj, 0, self.n - 1)
+        out: np.ndarray = (js + dj) % self.n if self.full else np.clip(js + dj, 0, self.n - 1)
+        return out
 
     def nearest_sorted(self, alpha: np.ndarray) -> np.ndarray:
         """Sorted index of the beam whose bearing is nearest to each of the angles ``alpha`` (rad)."""
@@ -230,7 +241,7 @@ class _BeamLookup:
         db_ = np.abs(_wrap(alpha - phs[b]))
         return np.where(da <= db_, a, b)
 
-    def offset_and_range(self, k_sorted: np.ndarray):
+    def offset_and_range(self, k_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For each pixel and the beam of sorted index ``k_sorted`` (Q,): the beam's index (Q,), the
         pixel's range from the beam's origin (Q,) m, and its angle off the beam's axis (Q,) rad."""
         kb = self.order[k_sorted]
@@ -239,7 +250,7 @@ class _BeamLookup:
         d = self.P - self.origin[kb]
         return kb, np.hypot(d[:, 0], d[:, 1]), _wrap(np.arctan2(d[:, 1], d[:, 0]) - self.phi[kb])
 
-    def sample(self, kb: np.ndarray, rho: np.ndarray):
+    def sample(self, kb: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """dB (Q,) of beam ``kb`` at range ``rho`` (m; NaN beyond its last bin), and whether it has that bin."""
         beams = self.beams
         b = np.floor(rho / beams.bin_length_m[kb]).astype(np.int64)
@@ -323,7 +334,8 @@ def _check_image_settings(beams: Beams, fill: str, resolution_m: float | None) -
     return res
 
 
-def _angular_reach(beams: Beams, phs: np.ndarray, fill: str, window_rad: float | None):
+def _angular_reach(beams: Beams, phs: np.ndarray, fill: str,
+                   window_rad: float | None) -> tuple[bool, float, float | None, float]:
     """The angular figures of a scan: whether it is a full turn, the beam spacing, the window and
     how far off a beam a pixel may be.
 
@@ -356,7 +368,7 @@ def _angular_reach(beams: Beams, phs: np.ndarray, fill: str, window_rad: float |
 
 
 def _pixel_grid(n_side: int, res: float, full: bool, phs: np.ndarray, origin: np.ndarray, r_img: float,
-                max_off: float):
+                max_off: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pixel centres of the image: a (2 n_side + 1)² square of pitch ``res`` (m), cut to a
     sector's wedge when the scan is not a full turn.
 
@@ -381,8 +393,8 @@ def _pixel_grid(n_side: int, res: float, full: bool, phs: np.ndarray, origin: np
 
 
 def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: str = "nearest",
-                    window_rad: float | None = None, max_range_m: float | None = None, poses=None,
-                    x_vehicle_sonar=(0.0, 0.0, 0.0), centre_time_s: float | None = None,
+                    window_rad: float | None = None, max_range_m: float | None = None,
+                    poses: Poses | None = None, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0), centre_time_s: float | None = None,
                     max_pixels: int = 25_000_000) -> AcousticImage:
     """Build the Cartesian acoustic image of a scan (module doc).
 
@@ -427,13 +439,18 @@ def cartesian_image(beams: Beams, *, resolution_m: float | None = None, fill: st
     xs, ys, P = _pixel_grid(n_side, res, full, phs, origin, r_img, max_off)
     look = _BeamLookup(beams, db, phi, order, origin, P, full=full, static=poses is None)
     js = look.nearest_beams()
-    val = _fill_nearest(look, js, max_off) if fill == "nearest" else _fill_window(look, js, w, step)
+    if fill == "nearest":
+        val = _fill_nearest(look, js, max_off)
+    else:
+        assert w is not None  # _angular_reach sets the window for fill="window" (fill checked above)
+        val = _fill_window(look, js, w, step)
     img = val.reshape(xs.size, ys.size).astype(np.float32)
     return AcousticImage(image_db=img, resolution_m=res, x_max_m=float(xs[0]), y_min_m=float(ys[0]),
                          x_world_frame=np.asarray(x_wc, dtype=np.float64), time_s=t_c)
 
 
-def display_levels(beams: Beams, *, min_range_m: float = 2.0, quantiles=(0.75, 0.95)) -> tuple[float, float]:
+def display_levels(beams: Beams, *, min_range_m: float = 2.0,
+                   quantiles: Sequence[float] = (0.75, 0.95)) -> tuple[float, float]:
     """Two amplitude levels that follow the data, for marking an image (not the segmentation).
 
     The quantiles (default the 75th and 95th percentiles) of the dB of the recorded bins beyond

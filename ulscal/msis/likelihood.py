@@ -55,6 +55,17 @@ history). A range scan's points ``p_frame_m`` are in its own frame ``x_world_fra
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any, cast
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
+    from ulscal.msis.dead_reckoning import DeadReckoningTrack
+    from ulscal.msis.poses import Poses
+    from ulscal.msis.segment import SegmentParams
+
+
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -119,11 +130,11 @@ class FieldParams:
     background_window_m: float = 4.0
     span_db: float = 20.0
     margin_db: float = 3.0
-    levels_m: tuple = DEFAULT_LEVELS_M
+    levels_m: tuple[Any, ...] = DEFAULT_LEVELS_M
     floor: float = 0.1
     max_range_m: float | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.fill not in ("nearest", "window"):
             raise LikelihoodError(f"fill must be 'nearest' or 'window', got {self.fill!r}")
         if self.background not in ("ring", "beam", "both"):
@@ -181,7 +192,7 @@ class LikelihoodField:
     sigma_m: float = 0.0
     kind: str = "acoustic"
     seen: np.ndarray | None = None
-    _grad: list = field(default_factory=list, repr=False, compare=False)
+    _grad: list[np.ndarray] = field(default_factory=list, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -194,20 +205,20 @@ class LikelihoodField:
         r = self.resolution_m
         return (self.y_min_m - r / 2, self.y_min_m + (w - 0.5) * r, self.x_max_m - (h - 0.5) * r, self.x_max_m + r / 2)
 
-    def rc_from_xy(self, p) -> np.ndarray:
+    def rc_from_xy(self, p: ArrayLike) -> np.ndarray:
         """Pixel coordinates ``(row, col)`` (..., 2) of frame points (..., 2), m."""
         p = np.asarray(p, dtype=np.float64)
         return np.stack([(self.x_max_m - p[..., 0]) / self.resolution_m, (p[..., 1] - self.y_min_m) / self.resolution_m],
                         -1)
 
-    def _gradients(self):
+    def _gradients(self) -> list[np.ndarray]:
         if not self._grad:
-            gr, gc = np.gradient(self.f.astype(np.float32))
+            gr, gc = cast("tuple[np.ndarray, np.ndarray]", np.gradient(self.f.astype(np.float32)))  # a 2-D raster
             # d f / d x = −(d f / d row)/res, d f / d y = (d f / d col)/res
             self._grad.extend([(-gr / self.resolution_m).astype(np.float32), (gc / self.resolution_m).astype(np.float32)])
         return self._grad
 
-    def _bilinear(self, p, images):
+    def _bilinear(self, p: ArrayLike, images: Sequence[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
         rc = self.rc_from_xy(p)
         h, w = self.shape
         r0 = np.floor(rc[..., 0])
@@ -217,18 +228,18 @@ class LikelihoodField:
         ri = np.where(inside, r0, 0).astype(np.intp)
         ci = np.where(inside, c0, 0).astype(np.intp)
         w00, w01, w10, w11 = (1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc
-        out = []
+        out: list[np.ndarray] = []
         for im in images:
             v = w00 * im[ri, ci] + w01 * im[ri, ci + 1] + w10 * im[ri + 1, ci] + w11 * im[ri + 1, ci + 1]
             out.append(np.where(inside, v, 0.0))
         return out, inside
 
-    def lookup(self, p) -> np.ndarray:
+    def lookup(self, p: ArrayLike) -> np.ndarray:
         """Bilinear ``f`` at frame points (..., 2), m; 0 off the raster."""
         (v,), _ = self._bilinear(p, [self.f])
         return v
 
-    def lookup_with_gradient(self, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def lookup_with_gradient(self, p: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f`` (...), its gradient ``df_dp`` (..., 2) in 1/m, and ``inside`` (...) at points (..., 2)."""
         gx, gy = self._gradients()
         (v, dx, dy), inside = self._bilinear(p, [self.f, gx, gy])
@@ -244,7 +255,7 @@ class LikelihoodField:
         if k > 1:
             h, w = (f.shape[0] // k) * k, (f.shape[1] // k) * k
             f = f[:h, :w].reshape(h // k, k, w // k, k).max(axis=(1, 3))
-            seen = seen[:h, :w].reshape(h // k, k, w // k, k).any(axis=(1, 3))
+            seen = cast("np.ndarray", seen[:h, :w].reshape(h // k, k, w // k, k).any(axis=(1, 3)))
         r = res * k
         sig_px = max(sigma_m, r) / r
         g = gaussian_filter(f.astype(np.float32), sig_px, mode="constant", truncate=3.0)
@@ -257,12 +268,12 @@ class LikelihoodField:
         return replace(self, f=g.astype(np.float32), resolution_m=r, x_max_m=self.x_max_m - off,
                        y_min_m=self.y_min_m + off, sigma_m=float(max(sigma_m, r)), seen=seen, _grad=[])
 
-    def pyramid(self, levels_m=DEFAULT_LEVELS_M) -> tuple["LikelihoodField", ...]:
+    def pyramid(self, levels_m: Sequence[float] = DEFAULT_LEVELS_M) -> tuple["LikelihoodField", ...]:
         """`level` for each σ (coarse to fine); the finest is at least one pixel."""
         return tuple(self.level(max(s, self.resolution_m)) for s in levels_m)
 
     # ---- storage ------------------------------------------------------------------------------
-    def save(self, path) -> Path:
+    def save(self, path: StrPath) -> Path:
         """Write to ``.npz`` (atomically); `LikelihoodField.load` reads it back."""
         import json
 
@@ -275,11 +286,11 @@ class LikelihoodField:
         if self.seen is not None:
             arrays["seen"] = self.seen
         with atomic_output(Path(path)) as fh:
-            np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
+            np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)  # type: ignore[arg-type]  # no key is allow_pickle
         return Path(path)
 
     @classmethod
-    def load(cls, path) -> "LikelihoodField":
+    def load(cls, path: StrPath) -> "LikelihoodField":
         """Read a field written by `save`; raises `LikelihoodError` naming the file."""
         import json
         import zipfile
@@ -339,7 +350,7 @@ def normalised_beams(beams: Beams, params: FieldParams | None = None) -> tuple[B
     return out, bg
 
 
-def acoustic_field(beams: Beams, *, poses=None, x_vehicle_sonar=(0.0, 0.0, 0.0), params: FieldParams | None = None,
+def acoustic_field(beams: Beams, *, poses: Poses | None = None, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0), params: FieldParams | None = None,
                    centre_time_s: float | None = None) -> LikelihoodField:
     """``I_i``: one revolution's acoustic image as a likelihood field (the unsmoothed base; take its
     `LikelihoodField.pyramid` to match).
@@ -414,7 +425,8 @@ class RangeScan:
         return int(self.beam.size)
 
 
-def range_scan(beams: Beams, *, poses=None, x_vehicle_sonar=(0.0, 0.0, 0.0), segmentation="adaptive",
+def range_scan(beams: Beams, *, poses: Poses | None = None, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0),
+               segmentation: SegmentParams | str = "adaptive",
                despike: bool = True, centroid_m: float | None = 0.5, params: FieldParams | None = None,
                centre_time_s: float | None = None) -> RangeScan:
     """``S_j``: segment a revolution (`ulscal.msis.segment.segment`, the best return of each beam),
@@ -460,7 +472,7 @@ def range_scan(beams: Beams, *, poses=None, x_vehicle_sonar=(0.0, 0.0, 0.0), seg
 
 
 # ============================================================================= range-based fields
-def _raster_like(scan: RangeScan, resolution_m: float, margin_m: float):
+def _raster_like(scan: RangeScan, resolution_m: float, margin_m: float) -> tuple[int, int, float, float]:
     """An empty raster around a scan's points (and its origin), field-image layout."""
     p = np.vstack([scan.p_frame_m, np.zeros((1, 2))])
     lo = np.floor((p.min(0) - margin_m) / resolution_m) * resolution_m
@@ -569,8 +581,9 @@ class Histories:
         A track that does not cover the recording.
     """
 
-    def __init__(self, beams: Beams, track, *, x_vehicle_sonar=(0.0, 0.0, 0.0), params: FieldParams | None = None,
-                 segmentation="adaptive", min_revolutions: int = 2):
+    def __init__(self, beams: Beams, track: DeadReckoningTrack, *, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0),
+                 params: FieldParams | None = None, segmentation: str | SegmentParams = "adaptive",
+                 min_revolutions: int = 2) -> None:
         from ulscal.msis.dead_reckoning import check_covers
 
         self.beams = beams
@@ -585,9 +598,9 @@ class Histories:
                                   f"matching needs at least {min_revolutions}")
         check_covers(track, beams.time_s, "the recording")
         self._poses = None if track.static else track.poses()
-        self._bases: dict = {}
-        self._fields: dict = {}
-        self._scans: dict = {}
+        self._bases: dict[int, LikelihoodField] = {}
+        self._fields: dict[int, tuple[LikelihoodField, ...]] = {}
+        self._scans: dict[int, RangeScan] = {}
 
     def __len__(self) -> int:
         return len(self.slices)
@@ -603,7 +616,8 @@ class Histories:
         """Dead-reckoned pose of revolution i's frame (the sonar at its central time), (3,)."""
         if self._poses is None:
             return oplus(self.track.state[0, :3], self.x_vehicle_sonar)
-        return self._poses.sonar_at(np.array([self.centre_time_s(i)]), self.x_vehicle_sonar)[0]
+        x: np.ndarray = self._poses.sonar_at(np.array([self.centre_time_s(i)]), self.x_vehicle_sonar)[0]
+        return x
 
     def field_base(self, i: int) -> LikelihoodField:
         """``I_i`` unsmoothed (`acoustic_field`)."""

@@ -60,6 +60,14 @@ Uses
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+    from numpy.typing import ArrayLike
+    from ulscal.msis.poses import Poses
+
+
 import math
 import time
 from dataclasses import dataclass, field
@@ -131,7 +139,7 @@ class MatchParams:
     min_points: int = 8
     max_window_m: float = 6.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.search not in ("grid", "local"):
             raise MatchError(f"search must be 'grid' or 'local', got {self.search!r}")
         if self.covariance not in ("sandwich", "hessian"):
@@ -186,7 +194,7 @@ class Match:
     converged: bool
     run_time_s: float
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"i": self.i, "j": self.j, "method": self.method,
                 "displacement": {"x": float(self.x_ij[0]), "y": float(self.x_ij[1]), "theta": float(self.x_ij[2])},
                 "covariance": self.cov.tolist(),
@@ -563,7 +571,8 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
 
 
 def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", params: MatchParams | None = None,
-               x_prior=None, prior_cov=None, both_ways: bool = False) -> Match:
+               x_prior: ArrayLike | None = None, prior_cov: ArrayLike | None = None,
+               both_ways: bool = False) -> Match:
     """Match revolution j onto revolution i of a mission with one of `METHODS` (module doc).
 
     ``x_prior`` (default: the dead-reckoning prior `Histories.prior`) starts the search;
@@ -606,7 +615,7 @@ def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", par
 
 
 def score_surface(pyramid, scan: RangeScan | np.ndarray, x_best, *, half_m: float = 1.0, step_m: float = 0.05,
-                  half_rad: float = math.radians(10.0), step_rad: float = math.radians(0.25)) -> dict:
+                  half_rad: float = math.radians(10.0), step_rad: float = math.radians(0.25)) -> dict[str, Any]:
     """``L`` on the finest level about ``x_best``: over (x, y) at its θ, and over θ at its (x, y).
 
     Returns
@@ -627,7 +636,7 @@ def score_surface(pyramid, scan: RangeScan | np.ndarray, x_best, *, half_m: floa
     return {"dx_m": d, "dy_m": d, "score_xy": sxy, "dtheta_rad": dt, "score_theta": st}
 
 
-def save_match_png(path, match: Match, surface: dict, *, truth=None) -> None:
+def save_match_png(path, match: Match, surface: dict[str, Any], *, truth=None) -> None:
     """A PNG of a match's score surface: L over (x, y) at the best θ and over θ, the prior marked."""
     import matplotlib
 
@@ -705,8 +714,8 @@ class PoseGraph:
     """
 
     x_world: np.ndarray
-    edges: list = field(default_factory=list)
-    headings: list = field(default_factory=list)
+    edges: list[Any] = field(default_factory=list)
+    headings: list[Any] = field(default_factory=list)
     bias_rad: float = 0.0
     bias_sigma_rad: float | None = None
 
@@ -798,7 +807,8 @@ def gate_match(m: Match, prior_cov, chi2: float = CHI2_3DOF_999) -> bool:
     return (not m.degenerate) and float(d @ np.linalg.solve(c, d)) <= chi2
 
 
-def correct_trajectory(hist: Histories, matches, *, x_nodes=None, gate: bool = True, compass: bool = True):
+def correct_trajectory(hist: Histories, matches: Iterable[Match], *, x_nodes: ArrayLike | None = None,
+                       gate: bool = True, compass: bool = True) -> tuple[np.ndarray, Poses, PoseGraph]:
     """Chain matches over a mission: a pose graph over the revolutions' frames (module doc).
 
     Factors: the dead reckoning between consecutive frames (the EKF's relative pose and covariance,
@@ -931,7 +941,7 @@ class MclParams:
     n_particles_tracking: int = 2000
     tempering: float = 0.2
     max_points: int = 150
-    motion_sigma: tuple = (0.05, 0.05, math.radians(0.5))
+    motion_sigma: tuple[Any, ...] = (0.05, 0.05, math.radians(0.5))
     converged_m: float = 0.3
     converged_rad: float = math.radians(3.0)
 
@@ -973,7 +983,8 @@ def _weighted_spread(X, w):
     return np.array([mx[0], mx[1], ang]), sd
 
 
-def monte_carlo_localisation(map_pyramid, hist: Histories, *, region=None, params: MclParams | None = None,
+def monte_carlo_localisation(map_pyramid: LikelihoodField | Sequence[LikelihoodField], hist: Histories, *,
+                             region: tuple[float, float, float, float] | None = None, params: MclParams | None = None,
                              seed: int = 0) -> MclResult:
     """Localise a mission's revolutions in a known map with a particle filter (module doc).
 

@@ -18,11 +18,16 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ulscal.geometry.se2 import oplus, oplus_jacobians, wrap_angle
 from ulscal.msis.beams import MsisError
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
 
 __all__ = ["PoseError", "PoseCoverageError", "Poses", "read_poses_csv", "write_poses_csv"]
 
@@ -53,7 +58,7 @@ class Poses:
     x_world_vehicle: np.ndarray
     cov: np.ndarray | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         t = np.asarray(self.time_s, dtype=np.float64)
         x = np.asarray(self.x_world_vehicle, dtype=np.float64)
         if t.ndim != 1 or x.shape != (t.size, 3):
@@ -85,16 +90,16 @@ class Poses:
         return int(self.time_s.size)
 
     @classmethod
-    def static(cls, t0_s: float, t1_s: float, x_world_vehicle=(0.0, 0.0, 0.0)) -> "Poses":
+    def static(cls, t0_s: float, t1_s: float, x_world_vehicle: ArrayLike = (0.0, 0.0, 0.0)) -> "Poses":
         """A vehicle that does not move over ``[t0_s, t1_s]``."""
         x = np.asarray(x_world_vehicle, dtype=np.float64)
         return cls(np.array([t0_s, max(t1_s, t0_s + 1e-6)]), np.stack([x, x]))
 
-    def covers(self, t_s) -> bool:
+    def covers(self, t_s: ArrayLike) -> bool:
         t = np.asarray(t_s, dtype=np.float64)
         return bool(t.size == 0 or (t.min() >= self.time_s[0] - 1e-9 and t.max() <= self.time_s[-1] + 1e-9))
 
-    def at(self, t_s) -> np.ndarray:
+    def at(self, t_s: ArrayLike) -> np.ndarray:
         """Poses ``x_world_vehicle`` (..., 3) interpolated at times ``t_s`` (...).
 
         Raises
@@ -114,15 +119,15 @@ class Poses:
         k = np.clip(np.searchsorted(self.time_s, tc, side="right") - 1, 0, len(self) - 2)
         w = (tc - self.time_s[k]) / (self.time_s[k + 1] - self.time_s[k])
         a, b = self.x_world_vehicle[k], self.x_world_vehicle[k + 1]
-        out = a + w[..., None] * (b - a)
+        out: np.ndarray = a + w[..., None] * (b - a)
         out[..., 2] = wrap_angle(a[..., 2] + w * wrap_angle(b[..., 2] - a[..., 2]))
         return out
 
-    def sonar_at(self, t_s, x_vehicle_sonar=(0.0, 0.0, 0.0)) -> np.ndarray:
+    def sonar_at(self, t_s: ArrayLike, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0)) -> np.ndarray:
         """Sonar poses ``x_world_sonar = x_world_vehicle(t) ⊕ x_vehicle_sonar``, (..., 3)."""
         return oplus(self.at(t_s), np.asarray(x_vehicle_sonar, dtype=np.float64))
 
-    def cov_at(self, t_s) -> np.ndarray | None:
+    def cov_at(self, t_s: ArrayLike) -> np.ndarray | None:
         """Covariances of ``x_world_vehicle`` (..., 3, 3) at times ``t_s``, linearly interpolated
         between the samples (exact for a random walk's linearly growing variance); None when the
         series has none.
@@ -141,19 +146,21 @@ class Poses:
         tc = np.clip(t, self.time_s[0], self.time_s[-1])
         k = np.clip(np.searchsorted(self.time_s, tc, side="right") - 1, 0, len(self) - 2)
         w = ((tc - self.time_s[k]) / (self.time_s[k + 1] - self.time_s[k]))[..., None, None]
-        return (1.0 - w) * self.cov[k] + w * self.cov[k + 1]
+        cov: np.ndarray = (1.0 - w) * self.cov[k] + w * self.cov[k + 1]
+        return cov
 
-    def sonar_cov_at(self, t_s, x_vehicle_sonar=(0.0, 0.0, 0.0)) -> np.ndarray | None:
+    def sonar_cov_at(self, t_s: ArrayLike, x_vehicle_sonar: ArrayLike = (0.0, 0.0, 0.0)) -> np.ndarray | None:
         """Covariances (..., 3, 3) of the sonar poses `sonar_at` gives: the vehicle's through
         ``∂(x ⊕ x_vehicle_sonar)/∂x`` (the mounting taken as exact); None without covariances."""
         c = self.cov_at(t_s)
         if c is None:
             return None
         J1, _ = oplus_jacobians(self.at(t_s), np.asarray(x_vehicle_sonar, dtype=np.float64))
-        return J1 @ c @ np.swapaxes(J1, -1, -2)
+        out: np.ndarray = J1 @ c @ np.swapaxes(J1, -1, -2)
+        return out
 
 
-def read_poses_csv(path) -> Poses:
+def read_poses_csv(path: StrPath) -> Poses:
     """Read a pose file (module doc). Raises `PoseError` naming the file and the line."""
     path = Path(path)
     try:
@@ -196,7 +203,7 @@ def read_poses_csv(path) -> Poses:
         raise PoseError(f"{path}: {e}") from None
 
 
-def write_poses_csv(path, poses: Poses) -> Path:
+def write_poses_csv(path: StrPath, poses: Poses) -> Path:
     """Write a pose file readable by `read_poses_csv` (atomically)."""
     from ulscal.io.files import atomic_write_text
 

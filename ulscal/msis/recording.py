@@ -11,10 +11,18 @@ Recognised inputs (by content, then by name):
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.msis.beams import Beams, BeamsFormatError, MsisError, split_revolutions
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from _typeshed import StrPath
+
+    from ulscal.msis.rosbag import BeamMapping
 
 __all__ = ["RecordingError", "open_recording", "describe", "recording_kind"]
 
@@ -23,7 +31,7 @@ class RecordingError(MsisError):
     """A path that is no MSIS recording ulscal can read."""
 
 
-def recording_kind(path) -> str:
+def recording_kind(path: StrPath) -> str:
     """``"bag"``, ``"ros2"``, ``"msisraw"``, ``"seanet"`` or ``"beams"``; raises `RecordingError`."""
     path = Path(path)
     if not path.exists():
@@ -49,8 +57,9 @@ def recording_kind(path) -> str:
                          "byte stream or a beams .npz)")
 
 
-def open_recording(path, *, topic: str | None = None, mapping=None, mounting: str | None = None,
-                   sound_speed_m_s: float | None = None, progress=None) -> Beams:
+def open_recording(path: StrPath, *, topic: str | None = None, mapping: BeamMapping | str | None = None,
+                   mounting: str | None = None, sound_speed_m_s: float | None = None,
+                   progress: Callable[..., object] | None = None) -> Beams:
     """Read a recording (module doc) into `Beams`.
 
     Parameters
@@ -92,7 +101,7 @@ def open_recording(path, *, topic: str | None = None, mapping=None, mounting: st
     return beams
 
 
-def _angle_span_deg(head_angle_rad: np.ndarray, mode: str) -> dict:
+def _angle_span_deg(head_angle_rad: np.ndarray, mode: str) -> dict[str, Any]:
     """The head angles covered, degrees: 0–360 for continuous recordings; for a sector scan the
     unwrapped span with its middle in (−180, 180] (a sector across ahead reads −45…45, not
     0…358)."""
@@ -108,7 +117,7 @@ def _angle_span_deg(head_angle_rad: np.ndarray, mode: str) -> dict:
     return {"min": lo + mid_w - mid, "max": hi + mid_w - mid}
 
 
-def describe(beams: Beams) -> dict:
+def describe(beams: Beams) -> dict[str, Any]:
     """A summary of a recording: beams, revolutions (full turns), settings, rates, time span.
 
     Returns
@@ -122,7 +131,7 @@ def describe(beams: Beams) -> dict:
     steps = np.abs(np.diff(np.unwrap(beams.head_angle_rad)))
     steps = steps[steps > 1e-9]
 
-    def uniq(a, nd=6):
+    def uniq(a: np.ndarray, nd: int = 6) -> list[float | str]:
         v = np.unique(np.round(a[np.isfinite(a)], nd))
         return [float(x) for x in v[:8]] + (["…"] if v.size > 8 else [])
 

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, fields as dc_fields
+from typing import TYPE_CHECKING, Any, Generic, Literal, TypeVar, cast, overload
 
 from ulscal.protocol.errors import ProtocolError
 from ulscal.protocol.link import (STANDARD_BAUDS, LinkError, LinkLostError, LinkStats, PortOpenError,
@@ -81,6 +82,16 @@ from ulscal.protocol.transaction import (_MAX_RETRIES, DeviceBusyError, DeviceNa
                                          NoReplyError, NotHomedError, ProfileNotHeldError, Transaction,
                                          VersionMismatchError)
 from ulscal.protocol.transaction import max_reply_wire_bytes  # noqa: F401 - re-exported (it was defined here)
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator, Sequence
+
+    import numpy as np
+    from _typeshed import DataclassInstance
+    from serial.rs485 import RS485Settings
+
+_D = TypeVar("_D", bound="DataclassInstance")
+_T = TypeVar("_T")
 
 __all__ = ["ScannerClient", "DeviceInfo", "DeviceParams", "DeviceStatus", "LinkStats", "ProfileReceived",
            "ProfileLost", "ScanEnded", "DeviceErrorReport", "ScanStream", "STANDARD_BAUDS",
@@ -103,7 +114,7 @@ class UnexpectedReplyError(ProtocolError):
 
 
 # =============================================================================== data
-def _from_fields(cls, m: Message, **conv):
+def _from_fields(cls: type[_D], m: Message, **conv: Callable[[Any], Any]) -> _D:
     kw = {}
     for f in dc_fields(cls):
         if f.name in m.fields:
@@ -145,7 +156,7 @@ class DeviceInfo:
     max_held_profiles: int
     max_chunk_bytes: int
     address: int = 1
-    sector_steps: tuple | None = None
+    sector_steps: tuple[int, int] | None = None
 
     @property
     def protocol_version(self) -> str:
@@ -166,7 +177,7 @@ class DeviceParams:
     laser_power_pct: int
     threshold_dn: int
 
-    def to_fields(self) -> dict:
+    def to_fields(self) -> dict[str, Any]:
         """The ``set_params`` fields."""
         return {f.name: getattr(self, f.name) for f in dc_fields(self)}
 
@@ -237,19 +248,28 @@ class DeviceErrorReport:
 
 
 # =============================================================================== client
-class _Layer:
-    """An attribute of `ScannerClient` that lives on one of its layers (``link`` or ``transaction``)."""
+class _Layer(Generic[_T]):
+    """An attribute of `ScannerClient` that lives on one of its layers (``link`` or ``transaction``);
+    ``_T`` is its type there."""
 
     def __init__(self, layer: str):
         self.layer = layer
 
-    def __set_name__(self, owner, name):
+    def __set_name__(self, owner: type, name: str) -> None:
         self.name = name
 
-    def __get__(self, obj, owner=None):
-        return self if obj is None else getattr(getattr(obj, self.layer), self.name)
+    @overload
+    def __get__(self, obj: None, owner: type | None = None) -> _Layer[_T]: ...
+    @overload
+    def __get__(self, obj: object, owner: type | None = None) -> _T: ...
 
-    def __set__(self, obj, value):
+    def __get__(self, obj: object, owner: type | None = None) -> _Layer[_T] | _T:
+        if obj is None:
+            return self
+        value: _T = getattr(getattr(obj, self.layer), self.name)
+        return value
+
+    def __set__(self, obj: object, value: _T) -> None:
         setattr(getattr(obj, self.layer), self.name, value)
 
 
@@ -286,20 +306,20 @@ class ScannerClient:
         ``info`` are its).
     """
 
-    port = _Layer("link")
-    baud = _Layer("link")
-    rs485 = _Layer("link")
-    write_timeout_s = _Layer("link")
-    stats = _Layer("link")
-    address = _Layer("transaction")
-    timeout_s = _Layer("transaction")
-    max_retries = _Layer("transaction")
-    slack_s = _Layer("transaction")
-    info = _Layer("transaction")
+    port: _Layer[str] = _Layer("link")
+    baud: _Layer[int] = _Layer("link")
+    rs485: _Layer[bool | RS485Settings] = _Layer("link")
+    write_timeout_s: _Layer[float] = _Layer("link")
+    stats: _Layer[LinkStats] = _Layer("link")
+    address: _Layer[int] = _Layer("transaction")
+    timeout_s: _Layer[float | None] = _Layer("transaction")
+    max_retries: _Layer[int] = _Layer("transaction")
+    slack_s: _Layer[float] = _Layer("transaction")
+    info: _Layer[DeviceInfo | None] = _Layer("transaction")
 
-    def __init__(self, port: str, *, baud: int = 115200, address: int = 1, rs485=False,
+    def __init__(self, port: str, *, baud: int = 115200, address: int = 1, rs485: bool | RS485Settings = False,
                  timeout_s: float | None = None, max_retries: int = _MAX_RETRIES, slack_s: float = 0.1,
-                 write_timeout_s: float = 2.0):
+                 write_timeout_s: float = 2.0) -> None:
         if isinstance(address, bool) or not isinstance(address, int) or \
                 not DEVICE_ADDRESS_MIN <= address <= DEVICE_ADDRESS_MAX:
             raise ValueError(f"address must be a device address {DEVICE_ADDRESS_MIN}..{DEVICE_ADDRESS_MAX}; "
@@ -328,10 +348,10 @@ class ScannerClient:
     def is_open(self) -> bool:
         return self.link.is_open
 
-    def __enter__(self):
+    def __enter__(self) -> ScannerClient:
         return self.open()
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> Literal[False]:
         self.close()
         return False
 
@@ -347,18 +367,19 @@ class ScannerClient:
         """The reply timeout of one attempt of ``command`` (module docstring), s."""
         return self.transaction.reply_timeout_s(command)
 
-    def drain_stream(self) -> list:
+    def drain_stream(self) -> list[Message]:
         """Take every stream message (profile, scan_done, error) received and not yet consumed."""
         return self.transaction.drain_stream()
 
     # ------------------------------------------------------------------ transactions
-    def command(self, name: str, fields: dict | None = None, *, match=None, timeout_s: float | None = None,
+    def command(self, name: str, fields: dict[str, Any] | None = None, *,
+                match: Callable[[Message], bool] | None = None, timeout_s: float | None = None,
                 retries: int | None = None) -> Message:
         """Send a command and return its reply: stop-and-wait with retries (`Transaction.command`,
         which lists its parameters and errors)."""
         return self.transaction.command(name, fields, match=match, timeout_s=timeout_s, retries=retries)
 
-    def broadcast(self, name: str, fields: dict | None = None, *, repeat: int = 2) -> None:
+    def broadcast(self, name: str, fields: dict[str, Any] | None = None, *, repeat: int = 2) -> None:
         """Send a broadcast command (``stop_scan``, ``laser``) to every device, ``repeat`` times;
         none replies (`Transaction.broadcast`)."""
         self.transaction.broadcast(name, fields, repeat=repeat)
@@ -379,17 +400,18 @@ class ScannerClient:
             raise UnexpectedReplyError(f"{self.port}: identify was answered by {m.name}")
         if m["protocol_major"] != PROTOCOL_MAJOR:
             self.transaction.refuse_version(m["protocol_major"], m["protocol_minor"], "its identify_reply")
-        self.info = DeviceInfo(
+        info = DeviceInfo(
             m["serial_number"], m["firmware_version"], m["device_profile"], m["protocol_major"], m["protocol_minor"],
             m["image_width_px"], m["image_height_px"], float(m["step_deg"]), m["max_held_profiles"],
             m["max_chunk_bytes"], self.address,
             None if m["sector_min_step"] is None else (int(m["sector_min_step"]), int(m["sector_max_step"])))
-        return self.info
+        self.info = info
+        return info
 
     def get_params(self) -> DeviceParams:
         return _from_fields(DeviceParams, self.command("get_params"))
 
-    def set_params(self, **changes) -> DeviceParams:
+    def set_params(self, **changes: Any) -> DeviceParams:
         """Read-modify-write of the parameters (``get_params``, then ``set_params`` with
         ``changes`` applied); returns the parameters the device applied.
 
@@ -461,7 +483,7 @@ class ScannerClient:
         """Ask the device to stop its scan after the profile in progress (ack also when idle)."""
         self.command("stop_scan")
 
-    def stop_scan_and_collect(self, *, timeout_s: float = 30.0) -> list:
+    def stop_scan_and_collect(self, *, timeout_s: float = 30.0) -> list[ProfileRecord]:
         """Stop a running scan and return the profiles that still arrive before it ends.
 
         For a scan this host did not start or lost track of (after a reconnect, or a host that
@@ -477,7 +499,8 @@ class ScannerClient:
         self.transaction.scanning = True
         try:
             self.stop_scan()
-            got = [m.profile for m in self.drain_stream() if m.name == "profile"]
+            # a decoded profile message always holds its ProfileRecord
+            got = [cast(ProfileRecord, m.profile) for m in self.drain_stream() if m.name == "profile"]
             end = time.monotonic() + timeout_s
             while True:
                 m = self.transaction.next_stream_message(min(1.0, max(0.0, end - time.monotonic())))
@@ -500,9 +523,12 @@ class ScannerClient:
         m = self.command("retransmit_profile", {"profile_index": int(index)},
                          match=lambda m: m.profile is not None and m.profile.index == int(index))
         self.stats.retransmitted += 1
-        return m.profile
+        rec = m.profile
+        assert rec is not None          # `match` accepts only a profile reply with a profile (a nak raised)
+        return rec
 
-    def capture_image(self, *, laser_on: bool = True, exposure_us: int = 0, progress=None):
+    def capture_image(self, *, laser_on: bool = True, exposure_us: int = 0,
+                      progress: Callable[[int, int], object] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Capture one full sensor image and read it chunk by chunk (diagnostics, calibration).
 
         Returns
@@ -523,7 +549,7 @@ class ScannerClient:
         m = self.command("capture_image", {"laser_on": bool(laser_on), "exposure_us": int(exposure_us)})
         info = dict(m.fields)
         n = info["n_chunks"]
-        parts = []
+        parts: list[bytes] = []
         for k in range(n):
             c = self.command("get_image_chunk", {"image_id": info["image_id"], "chunk": k})
             if c["chunk"] != k or c["image_id"] != info["image_id"]:
@@ -547,10 +573,11 @@ class ScannerClient:
         """Store a calibration file on the device (``cal_write`` chunks, then ``cal_commit``)."""
         import zlib
 
-        if self.info is None:
-            self.identify()
+        info = self.info
+        if info is None:
+            info = self.identify()          # sets self.info and returns it
         data = bytes(data)
-        cb = self.info.max_chunk_bytes
+        cb = info.max_chunk_bytes
         n = max(1, -(-len(data) // cb))
         for k in range(n):
             self.command("cal_write", {"chunk": k, "n_chunks": n, "total_bytes": len(data),
@@ -570,7 +597,7 @@ class ScannerClient:
         return data
 
     # ------------------------------------------------------------------ link recovery
-    def reconnect(self, *, bauds=None) -> DeviceInfo:
+    def reconnect(self, *, bauds: Sequence[int] | None = None) -> DeviceInfo:
         """Re-establish contact after a lost link (§11): reopen the port, reset decoder and
         sequence tracking, ``identify`` (SYNC) at the last baud rate, then at the standard rates.
 
@@ -583,7 +610,7 @@ class ScannerClient:
             raise self.transaction.refused
         self.stats.reconnects += 1
         order = self.link.reconnect_bauds(bauds)
-        last = None
+        last: NoReplyError | GarbageFloodError | LinkLostError | None = None
         for b in order:
             self.close()
             self.baud = b
@@ -595,6 +622,7 @@ class ScannerClient:
                 if self.link.is_virtual:
                     break                       # a pty or socket has no baud rate to try
         self.baud = order[0]
+        assert last is not None         # order is never empty (the last rate first), so one attempt failed
         raise last
 
     def acknowledge_restart(self) -> None:
@@ -650,7 +678,7 @@ class ScanStream:
         self.stall_timeout_s = float(stall_timeout_s)
         self.expected = self.first
         self.end: int | None = None            # last index, once known
-        self.missing: dict = {}                # index -> None, insertion-ordered
+        self.missing: dict[int, None] = {}               # index -> None, insertion-ordered
         self.period_s = 1.0
         self._last_t: float | None = None
         self.ended: ScanEnded | None = None
@@ -669,7 +697,7 @@ class ScanStream:
         for i in range(lo, hi):
             self.missing[i] = None
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[ProfileReceived | ProfileLost | ScanEnded | DeviceErrorReport]:
         c = self.client
         last_profile_t = time.monotonic()
         try:
@@ -721,6 +749,7 @@ class ScanStream:
                     continue
                 if m.name == "profile":
                     rec = m.profile
+                    assert rec is not None      # a decoded profile message always holds its ProfileRecord
                     idx = rec.index
                     last_profile_t = time.monotonic()
                     if not (m.flags & FrameFlag.REPLAY):

@@ -85,7 +85,7 @@ class ProfileRecord:
     def n_rows(self) -> int:
         return int(self.u_px.size)
 
-    def as_assembly_tuple(self):
+    def as_assembly_tuple(self) -> tuple[int, int, np.ndarray, np.ndarray, None, np.ndarray]:
         """``(step, direction, u_px, valid, None, peak_dn)`` for
         `ulscal.scanner.assemble.assemble_scan` (noise estimated there; the peak signal enables
         the along-stripe blur correction)."""

@@ -30,6 +30,7 @@ import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ulscal.protocol.errors import MessageTableError, UnknownMessageError
 
@@ -297,8 +298,55 @@ def _int_flag(name: str, key: str) -> type:
     return enum.IntFlag(name, {k: 1 << b for k, b in TABLE.bitfields[key].items()}, module=__name__)
 
 
-DeviceState = _int_enum("DeviceState", "state")
-ScanEnd = _int_enum("ScanEnd", "scan_end")
-ErrorCode = _int_enum("ErrorCode", "error_code")
-FrameFlag = _int_flag("FrameFlag", "frame_flags")
-ErrorFlag = _int_flag("ErrorFlag", "error_flags")
+if TYPE_CHECKING:
+    # What a type checker sees: the same classes, written out (it cannot run the table). At run
+    # time they are built from the table (below); tests/test_typing.py checks the two agree.
+    class DeviceState(enum.IntEnum):
+        BOOT = 0
+        IDLE = 1
+        MOVING = 2
+        HOMING = 3
+        SCANNING = 4
+        CAPTURING = 5
+        FAULT = 6
+
+    class ScanEnd(enum.IntEnum):
+        COMPLETE = 0
+        STOPPED = 1
+        FAULT = 2
+
+    class ErrorCode(enum.IntEnum):
+        UNKNOWN_MESSAGE = 1
+        BAD_BODY = 2
+        BAD_VALUE = 3
+        BUSY = 4
+        NOT_HOMED = 5
+        PROFILE_NOT_HELD = 6
+        BAD_CHUNK = 7
+        CAL_CRC_MISMATCH = 8
+        NO_CALIBRATION = 9
+        STORAGE_FAILED = 10
+        HARDWARE_FAULT = 11
+        VERSION_MISMATCH = 12
+
+    class FrameFlag(enum.IntFlag):
+        RETRY = 1 << 0
+        REPLAY = 1 << 1
+        SYNC = 1 << 2
+
+    class ErrorFlag(enum.IntFlag):
+        MOTOR_STALL = 1 << 0
+        NOT_HOMED = 1 << 1
+        OVER_TEMPERATURE = 1 << 2
+        LASER_FAULT = 1 << 3
+        SENSOR_FAULT = 1 << 4
+        NO_CALIBRATION = 1 << 5
+        STORAGE_FAULT = 1 << 6
+        RX_ERRORS = 1 << 7
+        BROWNOUT = 1 << 8
+else:
+    DeviceState = _int_enum("DeviceState", "state")
+    ScanEnd = _int_enum("ScanEnd", "scan_end")
+    ErrorCode = _int_enum("ErrorCode", "error_code")
+    FrameFlag = _int_flag("FrameFlag", "frame_flags")
+    ErrorFlag = _int_flag("ErrorFlag", "error_flags")

@@ -14,6 +14,8 @@ pointing into the water) and converted here to the frame of the device behind th
 
 from __future__ import annotations
 
+from typing import Any
+
 import copy
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +42,7 @@ class DeviceProfileError(UlscalError, ValueError):
     """A device profile is missing a field, has a wrong value, or cannot be found."""
 
 
-def pose_from_dict(d: dict, what: str, *, design: bool = False) -> np.ndarray:
+def pose_from_dict(d: dict[str, Any], what: str, *, design: bool = False) -> np.ndarray:
     """4×4 transform from a pose block (see the module docstring).
 
     ``design=True`` drops the as-built misalignment (``rotvec_deg``): the pose as drawn."""
@@ -75,19 +77,20 @@ class SensorSpec:
 
     @property
     def max_dn(self) -> int:
-        return 2 ** int(self.adc_bits) - 1
+        n: int = 2 ** int(self.adc_bits) - 1              # int ** int types as Any
+        return n
 
 
 @dataclass(frozen=True)
 class OpticsSpec:
     """Lens facts the renderer needs beyond the calibrated model."""
 
-    pixel_pitch_um: tuple
+    pixel_pitch_um: tuple[Any, ...]
     f_number: float
     psf_sigma_px: float
     focus_distance_m: float
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """The calibration file's ``optics`` section (without its ``source``)."""
         return {"pixel_pitch_um": list(self.pixel_pitch_um), "f_number": self.f_number,
                 "psf_sigma_px": self.psf_sigma_px, "focus_distance_m": self.focus_distance_m}
@@ -100,7 +103,7 @@ class PortSpec:
 
     normal_head: np.ndarray
     distance_m: float
-    layers: tuple  # of (thickness_m, material name)
+    layers: tuple[Any, ...]  # of (thickness_m, material name)
 
     def build(self, R_head_dev: np.ndarray, wavelength_nm: float, n_water: float) -> FlatPort:
         """The `FlatPort` in the frame of the device whose rotation in the head is R_head_dev."""
@@ -131,7 +134,7 @@ class HeadSpec:
     microsteps: int
     zero_offset_deg: float
     backlash_arcmin: float
-    sector_deg: tuple
+    sector_deg: tuple[Any, ...]
     max_steps_per_s: float
     axis_body: np.ndarray          # unit rotation axis, body frame
     axis_point_body_m: np.ndarray  # a point on the axis, body frame
@@ -161,7 +164,7 @@ class DeviceProfile:
     camera_port: PortSpec
     laser: LaserSpec
     head: HeadSpec
-    raw: dict  # the (overridden) JSON document it was built from
+    raw: dict[str, Any]  # the (overridden) JSON document it was built from
 
     @property
     def T_head_laser(self) -> np.ndarray:
@@ -179,7 +182,8 @@ class DeviceProfile:
 
     @property
     def T_cam_laser(self) -> np.ndarray:
-        return invert(self.T_head_cam) @ self.laser.T_head_laser
+        T: np.ndarray = invert(self.T_head_cam) @ self.laser.T_head_laser
+        return T
 
     def camera_port_model(self, n_water: float) -> FlatPort:
         return self.camera_port.build(self.T_head_cam[:3, :3], self.laser.wavelength_nm, n_water)
@@ -192,12 +196,12 @@ class DeviceProfile:
         """The laser window as a `FlatPort` in the laser frame (origin at the fan apex)."""
         return self.laser.window.build(self.laser.T_head_laser[:3, :3], self.laser.wavelength_nm, n_water)
 
-    def with_overrides(self, overrides: dict) -> "DeviceProfile":
+    def with_overrides(self, overrides: dict[str, Any]) -> "DeviceProfile":
         """A new profile with ``overrides`` (nested dict) merged into the document."""
         return _build(_deep_merge(copy.deepcopy(self.raw), overrides), source=f"{self.name}+overrides")
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(base.get(k), dict):
             _deep_merge(base[k], v)
@@ -206,7 +210,7 @@ def _deep_merge(base: dict, over: dict) -> dict:
     return base
 
 
-def _port(d: dict, what: str) -> PortSpec:
+def _port(d: dict[str, Any], what: str) -> PortSpec:
     n = np.asarray(d["normal_head"], dtype=float)
     if n.shape != (3,) or not np.linalg.norm(n) > 0:
         raise DeviceProfileError(f"{what}.normal_head must be a non-zero 3-vector")
@@ -219,7 +223,7 @@ def _port(d: dict, what: str) -> PortSpec:
     return PortSpec(n / np.linalg.norm(n), float(d["distance_m"]), layers)
 
 
-def _build(doc: dict, source: str) -> DeviceProfile:
+def _build(doc: dict[str, Any], source: str) -> DeviceProfile:
     if doc.get("schema") != SCHEMA:
         raise DeviceProfileError(f"{source}: schema is {doc.get('schema')!r}, expected {SCHEMA!r}")
     with document_errors(source, DeviceProfileError):
@@ -257,7 +261,7 @@ def list_devices() -> list[str]:
     return sorted(p.stem for p in DEVICE_DIR.glob("*.json"))
 
 
-def load_device(name_or_path: str | Path = "uls100", overrides: dict | None = None) -> DeviceProfile:
+def load_device(name_or_path: str | Path = "uls100", overrides: dict[str, Any] | None = None) -> DeviceProfile:
     """Load a device profile by built-in name (``uls100``, ``wide``) or from a JSON file.
 
     Parameters

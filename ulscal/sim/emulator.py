@@ -65,6 +65,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import Any, Literal
 
 from ulscal import __version__
 from ulscal.protocol.framing import BadFrame
@@ -128,7 +129,7 @@ class EmulatorConfig:
     boot_step: int = 1500
     prefetch: int = 4
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not DEVICE_ADDRESS_MIN <= int(self.address) <= DEVICE_ADDRESS_MAX:
             raise EmulatorError(f"address must be {DEVICE_ADDRESS_MIN}..{DEVICE_ADDRESS_MAX}; got {self.address}")
         if self.baud not in SUPPORTED_BAUDS:
@@ -178,7 +179,7 @@ class EmulatedScanner(DeviceModel):
         self._wake_w.setblocking(False)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.stats = {"frames_sent": 0, "bytes_sent": 0, "profiles_sent": 0, "replays": 0, "naks": 0,
+        self.stats: dict[str, Any] = {"frames_sent": 0, "bytes_sent": 0, "profiles_sent": 0, "replays": 0, "naks": 0,
                       "commands": {}, "retries_from_cache": 0, "rx_bad_frames": 0, "bits_flipped": 0,
                       "bytes_dropped": 0, "garbage_bytes": 0, "late_replies": 0, "disconnects": 0,
                       "power_cuts": 0, "scans": 0, "bytes_received": 0}
@@ -190,8 +191,8 @@ class EmulatedScanner(DeviceModel):
     def _power_on(self, *, first: bool) -> None:
         super()._power_on(first=first)
         self.rx = MessageDecoder(address=self.address)
-        self.replies: deque = deque()           # (due time, wire bytes)
-        self._cur = None                        # frame in transmission: [bytes, offset, kind]
+        self.replies: deque[Any] = deque()           # (due time, wire bytes)
+        self._cur: list[Any] | None = None      # frame in transmission: [bytes, offset, kind]
         self._pacer = LinePacer(self.config.pace)
         self._link_down_until = 0.0
 
@@ -222,10 +223,10 @@ class EmulatedScanner(DeviceModel):
         for s in (self._wake_r, self._wake_w):
             s.close()
 
-    def __enter__(self):
+    def __enter__(self) -> EmulatedScanner:
         return self.start()
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> Literal[False]:
         self.stop()
         return False
 
@@ -289,7 +290,7 @@ class EmulatedScanner(DeviceModel):
         due = time.monotonic() + self._injector.reply_delay_s()
         self.replies.append((due, wire))
 
-    def _next_frame(self, now: float):
+    def _next_frame(self, now: float) -> tuple[bytes, str] | None:
         """The next frame to transmit: a due reply first, then the stream (None: nothing)."""
         if self.replies:
             for k, (due, wire) in enumerate(self.replies):

@@ -20,6 +20,7 @@ import time
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +66,9 @@ class DeviceModel:
     (an `ulscal.sim.emulator.EmulatorConfig`), ``serial_number`` and ``stats`` before the first
     `_power_on`, and provides the hooks `_enqueue`, `_wake` and `_profile_fault`.
     """
+
+    stats: dict[str, Any]                   # counters, and "commands": {name: count}
+    stored_calibration: bytes | None
 
     # ------------------------------------------------------------------ hooks
     def _enqueue(self, wire: bytes) -> None:
@@ -145,7 +149,7 @@ class DeviceModel:
         self._enqueue(wire)
 
     # ------------------------------------------------------------------ the profile stream
-    def _stream_frame(self, now: float):
+    def _stream_frame(self, now: float) -> tuple[bytes, str] | None:
         """The scan's next frame: a profile, ``scan_done`` or a source error (None: nothing now)."""
         sc = self.scan
         if sc is None or self.state != DeviceState.SCANNING:

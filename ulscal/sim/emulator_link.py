@@ -62,7 +62,7 @@ class _Link:
     port: str = ""
     dropped_unread = 0
 
-    def fds(self) -> list:
+    def fds(self) -> list[int]:
         raise NotImplementedError
 
     def read(self, fd: int) -> bytes:
@@ -74,7 +74,7 @@ class _Link:
     def cut(self, until: float) -> None:
         """The cable is cut until ``until`` (monotonic s)."""
 
-    def poll_interval(self):
+    def poll_interval(self) -> float | None:
         """Longest the device may wait in ``select`` because of the link (None: no limit)."""
         return None
 
@@ -92,7 +92,7 @@ class PtyLink(_Link):
 
     _PROBE_S = 0.05
 
-    def __init__(self):
+    def __init__(self) -> None:
         try:
             import tty
 
@@ -109,12 +109,12 @@ class PtyLink(_Link):
         self._probe_at = 0.0
         self.dropped_unread = 0
 
-    def fds(self) -> list:
+    def fds(self) -> list[int]:
         if self.host_present or time.monotonic() >= self._probe_at:
             return [self._master]
         return []
 
-    def poll_interval(self):
+    def poll_interval(self) -> float | None:
         """Longest the device may wait before looking for a host again (None: it is there)."""
         return None if self.host_present else self._PROBE_S
 
@@ -178,7 +178,7 @@ class TcpLink(_Link):
         self.dropped_unread = 0
         self.connections = 0
 
-    def fds(self) -> list:
+    def fds(self) -> list[int]:
         out = [] if time.monotonic() < self._hold_until else [self._ls.fileno()]
         if self._conn is not None:
             out.append(self._conn.fileno())

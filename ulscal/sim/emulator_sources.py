@@ -21,11 +21,22 @@ import threading
 from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.protocol.profile import ProfileRecord
 from ulscal.protocol.testing import synthetic_profile
+
+if TYPE_CHECKING:
+    from collections.abc import Generator, Iterable
+
+    from _typeshed import StrPath
+
+    from ulscal.optics.water import Water
+    from ulscal.scanner.device import DeviceProfile
+    from ulscal.sim.scene import Scene
+    from ulscal.sim.stripe import StripeGroundTruth, VirtualScanner
 
 __all__ = ["ProfileSource", "SyntheticSource", "RenderedSource", "CachedSource", "load_truth"]
 
@@ -45,7 +56,7 @@ class ProfileSource:
     serial_number: str = "SIM-0000"
     device_name: str = "synthetic"
     step_deg: float = 0.018
-    sector_steps: tuple = (-4699, 4699)
+    sector_steps: tuple[int, int] = (-4699, 4699)
     zero_offset_deg: float = 0.0
     max_steps_per_s: float = 2000.0
     max_dn: int = 255
@@ -60,7 +71,7 @@ class ProfileSource:
         (``index`` and ``timestamp_us`` are set by the device)."""
         raise NotImplementedError
 
-    def profiles(self, steps, direction: int, **params):
+    def profiles(self, steps: Iterable[int], direction: int, **params: Any) -> Generator[ProfileRecord, None, None]:
         """`profile` of every step of a scan line, in order (a generator): what the device's
         producer asks for. Sources that can render several at once (`RenderedSource` with
         workers) override it; the profiles are the same."""
@@ -76,7 +87,7 @@ class ProfileSource:
         """Flush whatever the source writes (ground truth)."""
 
 
-def _empty_profile(step, direction, n_rows, exposure_us):
+def _empty_profile(step: int, direction: int, n_rows: int, exposure_us: float) -> ProfileRecord:
     z = np.zeros(n_rows)
     return ProfileRecord(0, int(step), int(direction), 0, float(exposure_us), z, z, np.zeros(n_rows, np.uint8))
 
@@ -97,7 +108,7 @@ class SyntheticSource(ProfileSource):
 
     def __init__(self, n_rows: int = 582, width_px: int = 752, *, seed: int = 0, noise_px: float = 0.2,
                  serial_number: str = "ULS100-SIM-0001", device_name: str = "uls100", step_deg: float = 0.018,
-                 sector_deg: tuple = (-85.0, 85.0), zero_offset_deg: float = 0.0, max_steps_per_s: float = 2000.0):
+                 sector_deg: tuple[float, float] = (-85.0, 85.0), zero_offset_deg: float = 0.0, max_steps_per_s: float = 2000.0):
         self.n_rows, self.width_px = int(n_rows), int(width_px)
         self.seed, self.noise_px = int(seed), float(noise_px)
         self.serial_number, self.device_name = serial_number, device_name
@@ -108,14 +119,15 @@ class SyntheticSource(ProfileSource):
         self.description = f"synthetic stripes ({noise_px} px noise, seed {seed})"
 
     @classmethod
-    def for_device(cls, device, *, seed: int = 0, noise_px: float = 0.2) -> "SyntheticSource":
+    def for_device(cls, device: DeviceProfile, *, seed: int = 0, noise_px: float = 0.2) -> "SyntheticSource":
         """Synthetic stripes with a device profile's size, serial number and head."""
         h = device.head
         return cls(device.camera.height_px, device.camera.width_px, seed=seed, noise_px=noise_px,
                    serial_number=device.serial_number, device_name=device.name, step_deg=h.step_deg,
                    sector_deg=tuple(h.sector_deg), zero_offset_deg=h.zero_offset_deg, max_steps_per_s=h.max_steps_per_s)
 
-    def profile(self, step, direction, *, exposure_us, threshold_dn, gain_db, laser_power_pct, laser_on):
+    def profile(self, step: int, direction: int, *, exposure_us: float, threshold_dn: float, gain_db: float,
+                laser_power_pct: int, laser_on: bool) -> ProfileRecord:
         if not laser_on:
             return _empty_profile(step, direction, self.n_rows, exposure_us)
         rng = _key_rng(self.seed, step, direction)
@@ -129,7 +141,8 @@ class SyntheticSource(ProfileSource):
             r = replace(r, u_px=np.where(low, 0.0, r.u_px), peak_dn=np.where(low, 0.0, r.peak_dn), quality=q)
         return r
 
-    def image(self, step, direction, *, laser_on, exposure_us, gain_db, laser_power_pct):
+    def image(self, step: int, direction: int, *, laser_on: bool, exposure_us: float, gain_db: float,
+              laser_power_pct: int) -> np.ndarray:
         H, W = self.n_rows, self.width_px
         rng = _key_rng(self.seed, step, direction, 7)
         img = 4.0 + rng.normal(0.0, 1.0, (H, W))
@@ -177,8 +190,9 @@ class RenderedSource(ProfileSource):
         The scene spec ``scene`` was made from (`ulscal.sim.scene.scene_from_spec`).
     """
 
-    def __init__(self, device, scene, *, water=None, water_type: str = "clear", seed: int = 0,
-                 method: str = "cog", half_window_px: int = 3, ambient_e: float = 40.0, truth_dir=None,
+    def __init__(self, device: DeviceProfile, scene: Scene, *, water: Water | None = None, water_type: str = "clear",
+                 seed: int = 0, method: str = "cog", half_window_px: int = 3, ambient_e: float = 40.0,
+                 truth_dir: StrPath | None = None,
                  exposure_us: float | None = None, workers: int = 1, scene_spec: str | None = None):
         if int(workers) > 1 and scene_spec is None:
             raise ValueError("RenderedSource: workers > 1 needs the scene_spec the workers build the scene from")
@@ -203,7 +217,7 @@ class RenderedSource(ProfileSource):
                              int(math.floor((h.sector_deg[1] - h.zero_offset_deg) / h.step_deg + 1e-9)))
         self.max_steps_per_s = h.max_steps_per_s
         self.max_dn = device.sensor.max_dn
-        self._scanners: dict = {}
+        self._scanners: dict[tuple[float, int], VirtualScanner] = {}
         self._vs = self._scanner(0.0, 100)
         if exposure_us is not None:
             self._exposure = float(exposure_us)
@@ -215,7 +229,7 @@ class RenderedSource(ProfileSource):
         self.description = (f"rendered frames of {device.name} ({water_type} water), {method} detector "
                             f"(h = {half_window_px} px), seed {seed}")
 
-    def _scanner(self, gain_db: float, laser_power_pct: int):
+    def _scanner(self, gain_db: float, laser_power_pct: int) -> VirtualScanner:
         """A `VirtualScanner` for the sensor gain and laser power in force (cached)."""
         from ulscal.sim.stripe import VirtualScanner
 
@@ -236,7 +250,8 @@ class RenderedSource(ProfileSource):
     def default_exposure_us(self) -> float:
         return self._exposure
 
-    def profile(self, step, direction, *, exposure_us, threshold_dn, gain_db, laser_power_pct, laser_on):
+    def profile(self, step: int, direction: int, *, exposure_us: float, threshold_dn: float, gain_db: float,
+                laser_power_pct: int, laser_on: bool) -> ProfileRecord:
         from ulscal.laser.peaks import detect_stripe
 
         vs = self._scanner(gain_db, laser_power_pct)
@@ -249,10 +264,11 @@ class RenderedSource(ProfileSource):
         if want_truth:
             self._write_truth(step, direction, f.gt)
         v = p.valid
+        assert p.quality is not None            # StripeProfile.__post_init__ sets it
         return ProfileRecord(0, int(step), int(direction), 0, float(exposure_us), np.where(v, p.u_px, 0.0),
                              np.where(v, p.peak_dn, 0.0), np.where(v, p.quality, 0).astype(np.uint8))
 
-    def profiles(self, steps, direction: int, **params):
+    def profiles(self, steps: Iterable[int], direction: int, **params: Any) -> Generator[ProfileRecord, None, None]:
         if self.workers <= 1:
             yield from super().profiles(steps, direction, **params)
             return
@@ -266,23 +282,25 @@ class RenderedSource(ProfileSource):
                                workers=self.workers, initializer=_worker_source, initargs=(spec,),
                                preload=["ulscal.sim.emulator_sources"])
 
-    def _write_truth(self, step, direction, gt) -> None:
+    def _write_truth(self, step: int, direction: int, gt: StripeGroundTruth) -> None:
+        assert self.truth_dir is not None       # profile() writes truth only when truth_dir is set
         path = self.truth_dir / f"step_{int(step)}_{int(direction):+d}.npz"
         tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")      # worker processes never share one
         np.savez(tmp, rows=gt.rows, u_px=gt.u_px, p_body=gt.p_body, step=int(step), direction=int(direction))
         os.replace(tmp, path)
 
-    def image(self, step, direction, *, laser_on, exposure_us, gain_db, laser_power_pct):
+    def image(self, step: int, direction: int, *, laser_on: bool, exposure_us: float, gain_db: float,
+              laser_power_pct: int) -> np.ndarray:
         vs = self._scanner(gain_db, laser_power_pct)
         f = vs.render(int(step), int(direction), laser=laser_on, rng=_key_rng(self.seed, step, direction, 2),
                       exposure_us=float(exposure_us), ground_truth=False)
         return f.image
 
 
-_WORKER_SOURCE: list = []
+_WORKER_SOURCE: list[RenderedSource] = []
 
 
-def _worker_source(spec) -> None:
+def _worker_source(spec: tuple[Any, ...]) -> None:
     """Process-pool initializer: this worker's `RenderedSource` (one process, no workers)."""
     from ulscal.optics.water import Water
     from ulscal.sim.scene import scene_from_spec
@@ -294,18 +312,18 @@ def _worker_source(spec) -> None:
                                         truth_dir=truth_dir, exposure_us=exposure)]
 
 
-def _worker_profile(step: int, direction: int, params: dict) -> ProfileRecord:
+def _worker_profile(step: int, direction: int, params: dict[str, Any]) -> ProfileRecord:
     return _WORKER_SOURCE[0].profile(step, direction, **params)
 
 
-def load_truth(truth_dir, scan_steps: dict) -> dict:
+def load_truth(truth_dir: StrPath, scan_steps: dict[str, Any]) -> dict[tuple[int, int], np.ndarray]:
     """The exact truth a `RenderedSource` wrote for a scan: ``{(profile index, row): p_body (3,)}``.
 
     ``scan_steps`` is the capture header's ``notes["scan_steps"]`` (``first_step``,
     ``direction``, ``step_size_steps``, ``n_profiles``): profile ``i`` is the frame at step
     ``first_step + direction · step_size_steps · i``. Profiles without a truth file are skipped."""
     truth_dir = Path(truth_dir)
-    truth: dict = {}
+    truth: dict[tuple[int, int], np.ndarray] = {}
     d = int(scan_steps["direction"])
     for i in range(int(scan_steps["n_profiles"])):
         st = int(scan_steps["first_step"]) + d * int(scan_steps["step_size_steps"]) * i
@@ -329,7 +347,7 @@ class CachedSource(ProfileSource):
     def __init__(self, source: ProfileSource, max_profiles: int = 4096):
         self.source = source
         self.max_profiles = int(max_profiles)
-        self._cache: OrderedDict = OrderedDict()
+        self._cache: OrderedDict[tuple[Any, ...], ProfileRecord] = OrderedDict()
         self._lock = threading.Lock()
         for k in ("n_rows", "width_px", "serial_number", "device_name", "step_deg", "sector_steps",
                   "zero_offset_deg", "max_steps_per_s", "max_dn"):
@@ -339,7 +357,7 @@ class CachedSource(ProfileSource):
     def default_exposure_us(self) -> float:
         return self.source.default_exposure_us()
 
-    def profile(self, step, direction, **kw):
+    def profile(self, step: int, direction: int, **kw: Any) -> ProfileRecord:
         key = (int(step), int(direction), *sorted(kw.items()))
         with self._lock:
             r = self._cache.get(key)
@@ -353,10 +371,10 @@ class CachedSource(ProfileSource):
                 self._cache.popitem(last=False)
         return r
 
-    def profiles(self, steps, direction, **kw):
+    def profiles(self, steps: Iterable[int], direction: int, **kw: Any) -> Generator[ProfileRecord, None, None]:
         steps = [int(st) for st in steps]
         with self._lock:
-            cached = {}
+            cached: dict[int, ProfileRecord | None] = {}
             for st in steps:
                 key = (st, int(direction), *sorted(kw.items()))
                 cached[st] = self._cache.get(key)
@@ -377,7 +395,7 @@ class CachedSource(ProfileSource):
         finally:
             fresh.close()
 
-    def image(self, step, direction, **kw):
+    def image(self, step: int, direction: int, **kw: Any) -> np.ndarray:
         return self.source.image(step, direction, **kw)
 
     def close(self) -> None:

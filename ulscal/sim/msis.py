@@ -51,7 +51,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, cast
 
 import numpy as np
 
@@ -61,6 +61,12 @@ from ulscal.geometry.se2 import oplus, wrap_angle
 from ulscal.msis.beams import NOMINAL_SOUND_SPEED_M_S, Beams, SonarInfo
 from ulscal.msis.poses import Poses
 from ulscal.optics.water import Water
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "MsisSimError", "SceneFormatError", "OutputExistsError",
@@ -127,15 +133,15 @@ class Corner:
         Name of the wall the corner belongs to.
     """
 
-    xy_world_m: tuple
+    xy_world_m: tuple[float, ...]
     angle_deg: float
     water_angle_deg: float
     kind: str
-    d1_world: tuple
-    d2_world: tuple
+    d1_world: tuple[float, ...]
+    d2_world: tuple[float, ...]
     wall: str
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
@@ -206,20 +212,20 @@ class MsisScene:
     seg_diffuse_db: np.ndarray
     seg_wall: np.ndarray
     seg_n_water_world: np.ndarray
-    walls: tuple
-    arcs: tuple
+    walls: tuple[dict[str, Any], ...]
+    arcs: tuple[dict[str, Any], ...]
     tgt_xy_world_m: np.ndarray
     tgt_radius_m: np.ndarray
     tgt_z_top_m: np.ndarray
     tgt_z_bottom_m: np.ndarray
     tgt_strength_db: np.ndarray
-    tgt_names: tuple
-    corners: tuple
+    tgt_names: tuple[str, ...]
+    corners: tuple[Corner, ...]
     start_x_world_vehicle: np.ndarray
     sonar_depth_m: float
     x_vehicle_sonar: np.ndarray
     speed_m_s: float
-    lawnmower: dict
+    lawnmower: dict[str, Any]
 
     @property
     def n_segments(self) -> int:
@@ -237,7 +243,7 @@ class MsisScene:
         """(T,) depth range of each target inside the water."""
         return np.maximum(self.tgt_z_top_m, 0.0), np.minimum(self.tgt_z_bottom_m, self.water_depth_m)
 
-    def truth_dict(self) -> dict:
+    def truth_dict(self) -> dict[str, Any]:
         """The scene's ground truth as plain JSON: walls with their segments, corners, arcs, targets."""
         walls = []
         for w in self.walls:
@@ -265,17 +271,17 @@ class _Doc:
     def __init__(self, src: str):
         self.src = src
 
-    def fail(self, key: str, msg: str):
+    def fail(self, key: str, msg: str) -> NoReturn:
         raise SceneFormatError(f"{self.src}: {key}: {msg}")
 
-    def get(self, d: dict, k: str, key: str, default=_REQUIRED):
+    def get(self, d: dict[str, Any], k: str, key: str, default: Any = _REQUIRED) -> Any:
         if k in d:
             return d[k]
         if default is _REQUIRED:
             self.fail(f"{key}.{k}" if key else k, "missing (required)")
         return default
 
-    def num(self, v, key: str, *, lo=None, hi=None, lo_open=False) -> float:
+    def num(self, v: Any, key: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             self.fail(key, f"expected a finite number, got {v!r}")
         v = float(v)
@@ -285,12 +291,12 @@ class _Doc:
             self.fail(key, f"{v} must be ≤ {hi}")
         return v
 
-    def xy(self, v, key: str) -> np.ndarray:
+    def xy(self, v: Any, key: str) -> np.ndarray:
         if not isinstance(v, (list, tuple)) or len(v) != 2:
             self.fail(key, f"expected [x, y] in metres, got {v!r}")
         return np.array([self.num(v[0], f"{key}[0]"), self.num(v[1], f"{key}[1]")])
 
-    def keys(self, d, key: str, allowed: set):
+    def keys(self, d: Any, key: str, allowed: set[str]) -> None:
         if not isinstance(d, dict):
             self.fail(key, f"expected an object, got {type(d).__name__}")
         extra = sorted(set(d) - allowed)
@@ -298,7 +304,8 @@ class _Doc:
             self.fail(key, f"unknown key(s) {', '.join(map(repr, extra))}; allowed: {', '.join(sorted(allowed))}")
 
 
-def _arc_points(doc: _Doc, a: dict, key: str, sagitta_m: float, full_circle: bool = False):
+def _arc_points(doc: _Doc, a: dict[str, Any], key: str, sagitta_m: float, full_circle: bool = False
+                ) -> tuple[np.ndarray, dict[str, Any]]:
     """Points of an arc (both ends included) or of a full circle (end excluded), world frame."""
     allowed = {"centre_m", "radius_m"} | (set() if full_circle else {"start_deg", "end_deg"})
     doc.keys(a, key, allowed)
@@ -330,7 +337,7 @@ _SCENE_KEYS = {"schema", "name", "description", "source", "notes", "water_depth_
 _VEHICLE_KEYS = {"start_xy_m", "start_heading_deg", "sonar_depth_m", "x_vehicle_sonar", "speed_m_s", "lawnmower"}
 
 
-def _parse_water(doc: _Doc, d: dict) -> tuple[str, float, float, float, float]:
+def _parse_water(doc: _Doc, d: dict[str, Any]) -> tuple[str, float, float, float, float]:
     """The top level of a scene document: its keys, schema, name, depth and water.
 
     Returns
@@ -358,7 +365,8 @@ def _parse_water(doc: _Doc, d: dict) -> tuple[str, float, float, float, float]:
     return name, depth, temp, sal, seabed_db
 
 
-def _path_points(doc: _Doc, path, key: str, wname: str, sag: float, arcs: list) -> tuple[list, list]:
+def _path_points(doc: _Doc, path: list[Any], key: str, wname: str, sag: float, arcs: list[dict[str, Any]]
+                 ) -> tuple[list[np.ndarray], list[bool]]:
     """The points of a wall's ``path_m``: ``[x, y]`` items and sampled ``{"arc": …}`` items.
 
     Parameters
@@ -377,7 +385,8 @@ def _path_points(doc: _Doc, path, key: str, wname: str, sag: float, arcs: list) 
     interior : list of bool
         Per point: True for the samples inside an arc (no corner there).
     """
-    pts, interior = [], []
+    pts: list[np.ndarray] = []
+    interior: list[bool] = []
     for ip, item in enumerate(path):
         ikey = f"{key}.path_m[{ip}]"
         if isinstance(item, dict):
@@ -395,7 +404,8 @@ def _path_points(doc: _Doc, path, key: str, wname: str, sag: float, arcs: list) 
     return pts, interior
 
 
-def _wall_outline(doc: _Doc, w: dict, key: str, wname: str, arcs: list) -> tuple[np.ndarray, list, bool]:
+def _wall_outline(doc: _Doc, w: dict[str, Any], key: str, wname: str, arcs: list[dict[str, Any]]
+                  ) -> tuple[np.ndarray, list[bool], bool]:
     """A wall's vertices: a ``circle`` or a ``path_m`` polyline (with arcs), and whether it is closed.
 
     Returns
@@ -433,7 +443,7 @@ def _wall_outline(doc: _Doc, w: dict, key: str, wname: str, arcs: list) -> tuple
     return P, interior, closed
 
 
-def _water_side(doc: _Doc, w: dict, key: str, P: np.ndarray, closed: bool) -> tuple[bool, bool]:
+def _water_side(doc: _Doc, w: dict[str, Any], key: str, P: np.ndarray, closed: bool) -> tuple[bool, bool]:
     """Which side of a wall is water: closed walls by orientation (container: water inside; solid:
     outside), open walls by their ``water_side``.
 
@@ -467,7 +477,7 @@ def _water_side(doc: _Doc, w: dict, key: str, P: np.ndarray, closed: bool) -> tu
     return False, side == "right"
 
 
-def _wall_corners(P: np.ndarray, interior: list, closed: bool, water_right: bool, wname: str) -> list[Corner]:
+def _wall_corners(P: np.ndarray, interior: list[bool], closed: bool, water_right: bool, wname: str) -> list[Corner]:
     """The corners of one wall: its vertices (not the samples inside an arc) where the angle
     between the two walls is at most `CORNER_MAX_ANGLE_DEG`.
 
@@ -502,7 +512,8 @@ def _wall_corners(P: np.ndarray, interior: list, closed: bool, water_right: bool
 _SEG_COLUMNS = ("p0", "p1", "z_top", "z_bottom", "reflectivity", "diffuse", "wall", "n_water")
 
 
-def _parse_wall(doc: _Doc, w: dict, iw: int, depth: float, segs: dict, arcs: list) -> tuple[dict, list[Corner]]:
+def _parse_wall(doc: _Doc, w: dict[str, Any], iw: int, depth: float, segs: dict[str, list[Any]],
+                arcs: list[dict[str, Any]]) -> tuple[dict[str, Any], list[Corner]]:
     """One item of ``walls``: its outline, water side, depth range and material.
 
     Parameters
@@ -558,7 +569,8 @@ def _parse_wall(doc: _Doc, w: dict, iw: int, depth: float, segs: dict, arcs: lis
     return wall, _wall_corners(P, interior, closed, water_right, wname)
 
 
-def _parse_walls(doc: _Doc, d: dict, depth: float) -> tuple[dict, list, list, list]:
+def _parse_walls(doc: _Doc, d: dict[str, Any], depth: float
+                 ) -> tuple[dict[str, list[Any]], list[dict[str, Any]], list[dict[str, Any]], list[Corner]]:
     """The ``walls`` of a scene document.
 
     Returns
@@ -574,8 +586,10 @@ def _parse_walls(doc: _Doc, d: dict, depth: float) -> tuple[dict, list, list, li
     walls_in = doc.get(d, "walls", "")
     if not isinstance(walls_in, list) or not walls_in:
         doc.fail("walls", "expected a non-empty list of walls")
-    segs = {col: [] for col in _SEG_COLUMNS}
-    walls, arcs, corners = [], [], []
+    segs: dict[str, list[Any]] = {col: [] for col in _SEG_COLUMNS}
+    walls: list[dict[str, Any]] = []
+    arcs: list[dict[str, Any]] = []
+    corners: list[Corner] = []
     for iw, w in enumerate(walls_in):
         wall, wall_corners = _parse_wall(doc, w, iw, depth, segs, arcs)
         walls.append(wall)
@@ -583,7 +597,8 @@ def _parse_walls(doc: _Doc, d: dict, depth: float) -> tuple[dict, list, list, li
     return segs, walls, arcs, corners
 
 
-def _parse_targets(doc: _Doc, d: dict, depth: float) -> tuple[list, list, list, list, list, list]:
+def _parse_targets(doc: _Doc, d: dict[str, Any], depth: float
+                   ) -> tuple[list[np.ndarray], list[float], list[float], list[float], list[float], list[str]]:
     """The ``targets`` of a scene document (vertical cylinders).
 
     Returns
@@ -595,7 +610,12 @@ def _parse_targets(doc: _Doc, d: dict, depth: float) -> tuple[list, list, list, 
     targets = d.get("targets", [])
     if not isinstance(targets, list):
         doc.fail("targets", "expected a list")
-    txy, tr, tzt, tzb, tdb, tn = [], [], [], [], [], []
+    txy: list[np.ndarray] = []
+    tr: list[float] = []
+    tzt: list[float] = []
+    tzb: list[float] = []
+    tdb: list[float] = []
+    tn: list[str] = []
     for it, t in enumerate(targets):
         key = f"targets[{it}]"
         doc.keys(t, key, _TARGET_KEYS)
@@ -612,7 +632,7 @@ def _parse_targets(doc: _Doc, d: dict, depth: float) -> tuple[list, list, list, 
     return txy, tr, tzt, tzb, tdb, tn
 
 
-def _parse_vehicle(doc: _Doc, d: dict, depth: float) -> tuple[np.ndarray, float, np.ndarray, float, dict]:
+def _parse_vehicle(doc: _Doc, d: dict[str, Any], depth: float) -> tuple[np.ndarray, float, np.ndarray, float, dict[str, Any]]:
     """The ``vehicle`` of a scene document: the defaults of a simulation in the scene.
 
     Returns
@@ -646,7 +666,7 @@ def _parse_vehicle(doc: _Doc, d: dict, depth: float) -> tuple[np.ndarray, float,
     return np.array([sxy[0], sxy[1], shd]), zs, np.array([mxy[0], mxy[1], mth]), speed, lawn
 
 
-def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
+def scene_from_dict(d: dict[str, Any], source: str = "<scene>") -> MsisScene:
     """Build an `MsisScene` from a parsed ``ulscal.msis_scene/1`` document (schema: jig_models/README.md).
 
     Raises
@@ -660,7 +680,7 @@ def scene_from_dict(d: dict, source: str = "<scene>") -> MsisScene:
     txy, tr, tzt, tzb, tdb, tn = _parse_targets(doc, d, depth)
     start, zs, xvs, speed, lawn = _parse_vehicle(doc, d, depth)
 
-    def arr(x, shape):
+    def arr(x: ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
         return np.asarray(x, dtype=np.float64).reshape(shape)
 
     return MsisScene(
@@ -689,7 +709,7 @@ def list_msis_scenes() -> list[str]:
     return out
 
 
-def load_msis_scene(name_or_path) -> MsisScene:
+def load_msis_scene(name_or_path: StrPath) -> MsisScene:
     """Load a scene by short name (``pool``, ``harbour``, ``basin``, or ``msis_pool``) or from a JSON file.
 
     Raises
@@ -775,15 +795,15 @@ class EchoModel:
     aeration_db: float = 15.0
     aeration_per_turn: float = 1.0
     aeration_mean_beams: float = 8.0
-    aeration_range_m: tuple = (0.8, 5.0)
-    aeration_width_m: tuple = (0.5, 2.5)
+    aeration_range_m: tuple[float, float] = (0.8, 5.0)
+    aeration_width_m: tuple[float, float] = (0.5, 2.5)
 
-    def noise_mean_db(self, r_m) -> np.ndarray:
+    def noise_mean_db(self, r_m: ArrayLike) -> np.ndarray:
         """Mean receiver self-noise at ranges ``r_m`` (any shape), dB."""
         r = np.maximum(np.asarray(r_m, dtype=np.float64), 1e-3)
         return self.noise_db_at_10m + self.noise_db_per_decade * np.log10(r / 10.0) + self.tvg_db_per_m * (r - 10.0)
 
-    def ringing_db_at(self, r_m) -> np.ndarray:
+    def ringing_db_at(self, r_m: ArrayLike) -> np.ndarray:
         """Ringing level at ranges ``r_m``, dB (−inf beyond ``ringing_m``)."""
         r = np.asarray(r_m, dtype=np.float64)
         with np.errstate(divide="ignore"):
@@ -847,12 +867,12 @@ class MsisPreset:
     bag_layout: str
     echo: EchoModel = field(default_factory=EchoModel)
     mode: str = "continuous"
-    sector_units: tuple | None = None
+    sector_units: tuple[int, int] | None = None
     bearing_offset_deg: float = 0.0
     source: str = ""
 
-    def __post_init__(self):
-        def bad(msg):
+    def __post_init__(self) -> None:
+        def bad(msg: str) -> NoReturn:
             raise MsisSimError(f"preset {self.name!r}: {msg}")
         if not (self.range_m > 0 and math.isfinite(self.range_m)):
             bad(f"range_m={self.range_m} must be > 0")
@@ -912,7 +932,7 @@ class MsisPreset:
         """The head's ADInterval for its range setting (module doc), 640 ns units."""
         return ad_interval_units(self.range_m, self.n_bins, sound_speed_m_s)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["echo"] = asdict(self.echo)
         d["ad_interval_units"] = self.ad_interval_units()
@@ -958,7 +978,7 @@ MSIS_PRESETS: dict[str, MsisPreset] = {
 }
 
 
-def msis_preset(name_or_preset, **overrides) -> MsisPreset:
+def msis_preset(name_or_preset: str | MsisPreset, **overrides: Any) -> MsisPreset:
     """A preset by name (`MSIS_PRESETS`), with fields replaced (``echo`` may be a dict of EchoModel fields).
 
     Examples
@@ -990,7 +1010,8 @@ def msis_preset(name_or_preset, **overrides) -> MsisPreset:
     return replace(p, **overrides)
 
 
-def head_angle_units(n_beams: int, step_units: int, *, mode: str = "continuous", sector_units=None) -> np.ndarray:
+def head_angle_units(n_beams: int, step_units: int, *, mode: str = "continuous",
+                     sector_units: Sequence[int] | None = None) -> np.ndarray:
     """Head angles of ``n_beams`` pings, 1/16 gradian, ``(n_beams,)`` int64 in [0, 6400).
 
     Continuous: ``(k · step) mod 6400`` from 0. Sector: ping-pong from the left limit to the right
@@ -999,13 +1020,15 @@ def head_angle_units(n_beams: int, step_units: int, *, mode: str = "continuous",
     k = np.arange(int(n_beams), dtype=np.int64)
     if mode == "continuous":
         return (k * int(step_units)) % GRAD16_PER_TURN
-    left, right = int(sector_units[0]), int(sector_units[1])
+    su = cast("Sequence[int]", sector_units)    # a sector needs them (None fails here as it always did)
+    left, right = int(su[0]), int(su[1])
     m = ((right - left) % GRAD16_PER_TURN) // int(step_units)
     if m < 1:
         raise MsisSimError(f"sector {sector_units} is narrower than one step of {step_units}")
     phase = k % (2 * m)
     pos = np.where(phase <= m, phase, 2 * m - phase)
-    return (left + pos * int(step_units)) % GRAD16_PER_TURN
+    units: np.ndarray = (left + pos * int(step_units)) % GRAD16_PER_TURN
+    return units
 
 
 # ============================================================================= effects
@@ -1056,34 +1079,35 @@ class Trajectory:
     """
 
     kind: str
-    x_world_vehicle0: tuple
+    x_world_vehicle0: tuple[float, ...]
     speed_m_s: float
-    piece_length_m: tuple
-    piece_curvature_1_m: tuple
-    params: dict = field(default_factory=dict)
+    piece_length_m: tuple[float, ...]
+    piece_curvature_1_m: tuple[float, ...]
+    params: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def static(cls, x_world_vehicle) -> "Trajectory":
+    def static(cls, x_world_vehicle: Iterable[float]) -> "Trajectory":
         return cls("static", tuple(map(float, x_world_vehicle)), 0.0, (math.inf,), (0.0,), {})
 
     @classmethod
-    def line(cls, x_world_vehicle0, speed_m_s: float) -> "Trajectory":
+    def line(cls, x_world_vehicle0: Iterable[float], speed_m_s: float) -> "Trajectory":
         """Straight ahead along the start heading."""
         return cls("line", tuple(map(float, x_world_vehicle0)), float(speed_m_s), (math.inf,), (0.0,), {})
 
     @classmethod
-    def circle(cls, x_world_vehicle0, speed_m_s: float, radius_m: float, *, starboard: bool = True) -> "Trajectory":
+    def circle(cls, x_world_vehicle0: Iterable[float], speed_m_s: float, radius_m: float, *, starboard: bool = True) -> "Trajectory":
         """A constant turn of ``radius_m`` (yaw rate ``±speed/radius``)."""
         k = (1.0 if starboard else -1.0) / float(radius_m)
         return cls("circle", tuple(map(float, x_world_vehicle0)), float(speed_m_s), (math.inf,), (k,),
                    {"radius_m": float(radius_m), "starboard": starboard})
 
     @classmethod
-    def lawnmower(cls, x_world_vehicle0, speed_m_s: float, *, leg_m: float, spacing_m: float, legs: int,
+    def lawnmower(cls, x_world_vehicle0: Iterable[float], speed_m_s: float, *, leg_m: float, spacing_m: float, legs: int,
                   first_turn: str = "starboard") -> "Trajectory":
         """``legs`` straight legs of ``leg_m`` joined by half circles of diameter ``spacing_m``, then at rest."""
         k = 2.0 / float(spacing_m) * (1.0 if first_turn == "starboard" else -1.0)
-        lengths, curv = [], []
+        lengths: list[float] = []
+        curv: list[float] = []
         for i in range(int(legs)):
             lengths.append(float(leg_m))
             curv.append(0.0)
@@ -1097,7 +1121,7 @@ class Trajectory:
     def length_m(self) -> float:
         return float(sum(self.piece_length_m))
 
-    def _starts(self):
+    def _starts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start arc length and start pose of every piece."""
         s = [0.0]
         poses = [np.asarray(self.x_world_vehicle0, dtype=np.float64)]
@@ -1106,19 +1130,19 @@ class Trajectory:
             s.append(s[-1] + L)
         return np.asarray(s), np.stack(poses), np.asarray(self.piece_curvature_1_m, dtype=np.float64)
 
-    def _arc(self, tau_s):
+    def _arc(self, tau_s: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         tau = np.asarray(tau_s, dtype=np.float64)
         s = np.clip(self.speed_m_s * tau, 0.0, self.length_m)
         return tau, s
 
-    def pose_at(self, tau_s) -> np.ndarray:
+    def pose_at(self, tau_s: ArrayLike) -> np.ndarray:
         """``x_world_vehicle`` at times ``tau_s`` since the start (any shape ``(...)``) → ``(..., 3)``."""
         tau, s = self._arc(tau_s)
         s0, x0, k = self._starts()
         i = np.clip(np.searchsorted(s0, s, side="right") - 1, 0, len(s0) - 1)
         return _advance(x0[i], s - s0[i], k[i])
 
-    def body_velocity_at(self, tau_s) -> np.ndarray:
+    def body_velocity_at(self, tau_s: ArrayLike) -> np.ndarray:
         """``(u_m_s, v_m_s, yaw_rate_rad_s)`` in the vehicle frame at ``tau_s`` → ``(..., 3)``."""
         tau, s = self._arc(tau_s)
         s0, _, k = self._starts()
@@ -1127,12 +1151,12 @@ class Trajectory:
         u = np.where(moving, self.speed_m_s, 0.0)
         return np.stack([u, np.zeros_like(u), k[i] * u], axis=-1)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "x_world_vehicle0": list(self.x_world_vehicle0), "speed_m_s": self.speed_m_s,
                 "length_m": self.length_m, **self.params}
 
 
-def _advance(x0, ds, k) -> np.ndarray:
+def _advance(x0: ArrayLike, ds: ArrayLike, k: ArrayLike) -> np.ndarray:
     """Pose after an arc length ``ds`` of curvature ``k`` from pose ``x0`` (broadcast, (..., 3))."""
     x0 = np.asarray(x0, dtype=np.float64)
     ds = np.asarray(ds, dtype=np.float64)
@@ -1147,7 +1171,7 @@ def _advance(x0, ds, k) -> np.ndarray:
 
 
 def trajectory_from_name(kind: str, scene: MsisScene, *, speed_m_s: float | None = None,
-                         x_world_vehicle0=None) -> Trajectory:
+                         x_world_vehicle0: ArrayLike | None = None) -> Trajectory:
     """The scene's default trajectory of a kind, from its start pose (or ``x_world_vehicle0``):
     ``static``; ``line`` (straight ahead); ``lawnmower`` (the scene's ``vehicle.lawnmower``, first turn
     to starboard); ``circle`` (a starboard turn of radius ``lawnmower.spacing_m``)."""
@@ -1185,7 +1209,7 @@ class DeadReckoningNoise:
 
     rate_hz: float = 5.0
     dvl_sigma_m_s: float = 0.02
-    dvl_bias_m_s: tuple = (0.004, -0.003)
+    dvl_bias_m_s: tuple[float, float] = (0.004, -0.003)
     compass_sigma_deg: float = 0.5
     compass_bias_deg: float = 1.0
 
@@ -1209,7 +1233,7 @@ class DeadReckoningNoise:
 
 
 def dead_reckoning(trajectory: Trajectory, t0_s: float, t_end_s: float, noise: DeadReckoningNoise,
-                   rng: np.random.Generator) -> tuple[Poses, dict]:
+                   rng: np.random.Generator) -> tuple[Poses, dict[str, Any]]:
     """Dead reckoning from simulated DVL + compass samples over ``[t0_s, t_end_s]``.
 
     The samples are at ``t0 + i/rate`` (the last at or after ``t_end_s``); the DVL's body
@@ -1244,26 +1268,29 @@ def dead_reckoning(trajectory: Trajectory, t0_s: float, t_end_s: float, noise: D
 
 
 # ============================================================================= physics helpers
-def _diffuse_fraction(echo: EchoModel, diffuse_db=None) -> np.ndarray:
+def _diffuse_fraction(echo: EchoModel, diffuse_db: ArrayLike | None = None) -> np.ndarray:
     """``d = 10^(diffuse_db/10)``: the wall's own level where given (not NaN), else the echo model's."""
     if diffuse_db is None:
         return np.asarray(10.0 ** (echo.diffuse_db / 10.0))
     x = np.asarray(diffuse_db, dtype=np.float64)
-    return 10.0 ** (np.where(np.isnan(x), echo.diffuse_db, x) / 10.0)
+    d: np.ndarray = 10.0 ** (np.where(np.isnan(x), echo.diffuse_db, x) / 10.0)
+    return d
 
 
-def wall_gain(incidence_rad, echo: EchoModel, diffuse_db=None) -> np.ndarray:
+def wall_gain(incidence_rad: ArrayLike, echo: EchoModel, diffuse_db: ArrayLike | None = None) -> np.ndarray:
     """Echo gain of a wall hit at incidence α (rad from its normal), linear power (1 at α = 0):
     ``(1 − d) exp(−(α/α_s)²) + d cos²α`` with ``d = 10^(diffuse_db/10)`` — the wall's own
     ``diffuse_db`` (broadcast with α; NaN: the echo model's) or ``echo.diffuse_db``."""
     a = np.asarray(incidence_rad, dtype=np.float64)
     d = _diffuse_fraction(echo, diffuse_db)
-    return (1.0 - d) * np.exp(-(a / math.radians(echo.specular_width_deg)) ** 2) + d * np.cos(a) ** 2
+    g: np.ndarray = (1.0 - d) * np.exp(-(a / math.radians(echo.specular_width_deg)) ** 2) + d * np.cos(a) ** 2
+    return g
 
 
-def _two_way_pattern(x_rad, width_rad) -> np.ndarray:
+def _two_way_pattern(x_rad: ArrayLike, width_rad: float) -> np.ndarray:
     """Two-way power pattern of a Gaussian beam with −3 dB one-way full width ``width_rad``."""
-    return 10.0 ** (-0.6 * (2.0 * np.asarray(x_rad) / width_rad) ** 2)
+    w: np.ndarray = 10.0 ** (-0.6 * (2.0 * np.asarray(x_rad) / width_rad) ** 2)
+    return w
 
 
 @dataclass(frozen=True)
@@ -1285,7 +1312,8 @@ class _SubRays:
 
     @property
     def el_far(self) -> np.ndarray:
-        return np.maximum(np.abs(self.el_lo), np.abs(self.el_hi))
+        far: np.ndarray = np.maximum(np.abs(self.el_lo), np.abs(self.el_hi))
+        return far
 
 
 def _subrays(preset: MsisPreset, tilt_rad: float, n_h: int, n_v: int, footprint: bool) -> _SubRays:
@@ -1307,7 +1335,8 @@ def _subrays(preset: MsisPreset, tilt_rad: float, n_h: int, n_v: int, footprint:
     return _SubRays(phi, w_h / w_h.sum(), el, el - half, el + half, w_v / w_v.sum(), tilt_rad, bv)
 
 
-def _ray_segment(o, dx, dy, p0, p1):
+def _ray_segment(o: np.ndarray, dx: np.ndarray, dy: np.ndarray, p0: np.ndarray, p1: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal distances along rays to segments (renderer: cross products).
 
     o (n, 2); dx, dy (n, J) ray directions; p0, p1 (S, 2) → t (n, J, S) (inf: no hit), |cos| of
@@ -1327,7 +1356,7 @@ def _ray_segment(o, dx, dy, p0, p1):
     return np.where(ok, t, np.inf), np.abs(den) / elen
 
 
-def _ray_circle(o, dx, dy, c, r):
+def _ray_circle(o: np.ndarray, dx: np.ndarray, dy: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Entry distance along rays to circles (renderer): o (n,2), dx, dy (n,J), c (T,2), r (T,) → (n,J,T)."""
     ox = (o[:, 0][:, None] - c[:, 0][None, :])[:, None, :]
     oy = (o[:, 1][:, None] - c[:, 1][None, :])[:, None, :]
@@ -1340,8 +1369,8 @@ def _ray_circle(o, dx, dy, c, r):
     return np.where(ok, t, np.inf)
 
 
-def axis_first_return(scene: MsisScene, x_world_sonar, bearing_rad, *, sonar_depth_m: float, tilt_rad: float = 0.0,
-                      max_range_m: float = math.inf, echo: EchoModel | None = None) -> dict:
+def axis_first_return(scene: MsisScene, x_world_sonar: ArrayLike, bearing_rad: ArrayLike, *, sonar_depth_m: float, tilt_rad: float = 0.0,
+                      max_range_m: float = math.inf, echo: EchoModel | None = None) -> dict[str, Any]:
     """The geometric first return along each beam's axis (ground truth; its own code path).
 
     For every beam, the axis ray from the sonar at world azimuth ``θ_world_sonar + bearing`` and
@@ -1466,13 +1495,15 @@ class _Bins:
     def dr_m(self) -> float:
         return 0.5 * self.c_m_s * self.tau_s
 
-    def index(self, rho_m) -> np.ndarray:
+    def index(self, rho_m: ArrayLike) -> np.ndarray:
         """Bin of an echo arriving from slant range ρ: ``floor(2ρ / (c τ))``."""
         with np.errstate(invalid="ignore", over="ignore"):
-            return np.floor(2.0 * np.asarray(rho_m) / (self.c_m_s * self.tau_s))
+            i: np.ndarray = np.floor(2.0 * np.asarray(rho_m) / (self.c_m_s * self.tau_s))
+            return i
 
 
-def _deposit(n_beams: int, bins: _Bins, beam, rho0, rho1, power) -> np.ndarray:
+def _deposit(n_beams: int, bins: _Bins, beam: np.ndarray, rho0: np.ndarray, rho1: np.ndarray,
+             power: np.ndarray) -> np.ndarray:
     """Echo envelopes → bin powers (n_beams, N): each echo lifts every bin its interval
     [rho0, rho1] (slant, m) overlaps by ``power`` (peak hold of a boxcar); echoes add."""
     N = bins.n
@@ -1491,7 +1522,7 @@ def _deposit(n_beams: int, bins: _Bins, beam, rho0, rho1, power) -> np.ndarray:
     return np.maximum(out[:, :N], 0.0)
 
 
-def boundary_profile(r_m, height_m: float, tilt_rad: float, beamwidth_v_rad: float) -> np.ndarray:
+def boundary_profile(r_m: ArrayLike, height_m: float, tilt_rad: float, beamwidth_v_rad: float) -> np.ndarray:
     """Shape of a flat boundary's backscatter (surface or seabed) along a beam, linear, peak 1.
 
     A boundary ``height_m`` above or below the sonar is met at slant range ρ under the grazing
@@ -1524,17 +1555,21 @@ def boundary_profile(r_m, height_m: float, tilt_rad: float, beamwidth_v_rad: flo
 class _Echoes:
     """Echo envelopes gathered for `_deposit`: per echo its beam, slant range interval and power."""
 
-    def __init__(self):
-        self.beam, self.r0, self.r1, self.p = [], [], [], []
+    def __init__(self) -> None:
+        self.beam: list[np.ndarray] = []
+        self.r0: list[np.ndarray] = []
+        self.r1: list[np.ndarray] = []
+        self.p: list[np.ndarray] = []
 
-    def add(self, k, r0, r1, p) -> None:
+    def add(self, k: ArrayLike, r0: ArrayLike, r1: ArrayLike, p: ArrayLike) -> None:
         """Add echoes: beam indices ``k``, slant ranges ``r0`` to ``r1`` (m), linear powers ``p`` (any equal shapes)."""
         self.beam.append(np.asarray(k, dtype=np.int64).ravel())
         self.r0.append(np.asarray(r0, dtype=np.float64).ravel())
         self.r1.append(np.asarray(r1, dtype=np.float64).ravel())
         self.p.append(np.asarray(p, dtype=np.float64).ravel())
 
-    def add_multiples(self, k, rho0, rho1, L_p: float, p, echo: EchoModel) -> None:
+    def add_multiples(self, k: np.ndarray, rho0: np.ndarray, rho1: np.ndarray, L_p: float, p: np.ndarray,
+                      echo: EchoModel) -> None:
         """The double, triple, … bounces of echoes of power ``p`` over ``[rho0, rho1]`` (m): at ``q·rho``,
         lengthened by the pulse ``L_p`` (m), ``multiple_loss_db`` weaker per extra round trip."""
         for q in range(2, 2 + echo.n_multiples):
@@ -1548,7 +1583,7 @@ class _Echoes:
                         np.concatenate(self.p))
 
 
-def _within_depth(t, zs: float, tan_e, lo, hi) -> np.ndarray:
+def _within_depth(t: np.ndarray, zs: float, tan_e: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Per elevation slice, the horizontal distances ``t`` (n, J, K) of the hits on the K objects
     that span the depth the slice reaches there (``lo``..``hi`` (K,), m; slices ``tan_e`` (M,), sonar
     at depth ``zs``), inf elsewhere: (n, J, M, K)."""
@@ -1557,7 +1592,8 @@ def _within_depth(t, zs: float, tan_e, lo, hi) -> np.ndarray:
         return np.where((z >= lo) & (z <= hi), t[:, :, None, :], np.inf)
 
 
-def _wall_hits(scene: MsisScene, o, dx, dy, zs: float, tan_e):
+def _wall_hits(scene: MsisScene, o: np.ndarray, dx: np.ndarray, dy: np.ndarray, zs: float, tan_e: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Nearest wall along every sub-ray: horizontal hits, then per elevation slice the nearest
     wall that spans the depth the slice reaches there.
 
@@ -1586,7 +1622,8 @@ def _wall_hits(scene: MsisScene, o, dx, dy, zs: float, tan_e):
     return t_h, cos_h, s_idx, t_wall
 
 
-def _target_occluders(scene: MsisScene, o, dx, dy, zs: float, tan_e, M: int):
+def _target_occluders(scene: MsisScene, o: np.ndarray, dx: np.ndarray, dy: np.ndarray, zs: float, tan_e: np.ndarray,
+                      M: int) -> tuple[np.ndarray, np.ndarray]:
     """Targets along every sub-ray: entry distances, and the nearest target per elevation slice
     (``o``, ``dx``, ``dy``, ``tan_e``: as `_wall_hits`).
 
@@ -1606,7 +1643,8 @@ def _target_occluders(scene: MsisScene, o, dx, dy, zs: float, tan_e, M: int):
 
 
 def _add_wall_echoes(out: _Echoes, scene: MsisScene, sub: _SubRays, echo: EchoModel, eff: MsisEffects,
-                     walls: tuple, wall_first, L_p: float, W: float) -> None:
+                     walls: tuple[np.ndarray, np.ndarray, np.ndarray], wall_first: np.ndarray, L_p: float,
+                     W: float) -> None:
     """The echoes of the sub-rays whose first hit is a wall (and their multiples).
 
     Parameters
@@ -1642,7 +1680,7 @@ def _add_wall_echoes(out: _Echoes, scene: MsisScene, sub: _SubRays, echo: EchoMo
 
 
 def _add_target_echoes(out: _Echoes, scene: MsisScene, zs: float, sub: _SubRays, echo: EchoModel,
-                       eff: MsisEffects, t_c, t_first, L_p: float) -> None:
+                       eff: MsisEffects, t_c: np.ndarray, t_first: np.ndarray, L_p: float) -> None:
     """The echo of the nearest visible target along each horizontal sub-ray (and its multiples).
 
     Parameters
@@ -1686,7 +1724,7 @@ def _add_target_echoes(out: _Echoes, scene: MsisScene, zs: float, sub: _SubRays,
 
 
 def _boundary_powers(scene: MsisScene, zs: float, sub: _SubRays, bins: _Bins, echo: EchoModel, eff: MsisEffects,
-                     t_h, t_first):
+                     t_h: np.ndarray, t_first: np.ndarray) -> np.ndarray | None:
     """Bin powers of the surface and the seabed: analytic profiles, shadowed beyond the first wall
     that reaches the boundary along each horizontal sub-ray and where a nearer obstacle blocks
     that elevation.
@@ -1730,8 +1768,9 @@ def _boundary_powers(scene: MsisScene, zs: float, sub: _SubRays, bins: _Bins, ec
     return P_bnd
 
 
-def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bins, echo: EchoModel,
-                   eff: MsisEffects, bursts) -> np.ndarray:
+def _render_echoes(scene: MsisScene, o: np.ndarray, az: np.ndarray, zs: float, sub: _SubRays, bins: _Bins,
+                   echo: EchoModel, eff: MsisEffects,
+                   bursts: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None) -> np.ndarray:
     """Deterministic bin powers (n, N), linear (10^(dB/10)), of the echoes of n beams from sonar
     positions o (n, 2) at world azimuths az (n,): walls, targets, multiples, surface, seabed and
     the given aeration bursts (beam index within the n, r0, r1, power)."""
@@ -1759,7 +1798,7 @@ def _render_echoes(scene: MsisScene, o, az, zs: float, sub: _SubRays, bins: _Bin
     return P
 
 
-def _randomise(P, bins: _Bins, echo: EchoModel, eff: MsisEffects, rng: np.random.Generator | None) -> np.ndarray:
+def _randomise(P: np.ndarray, bins: _Bins, echo: EchoModel, eff: MsisEffects, rng: np.random.Generator | None) -> np.ndarray:
     """Speckle on the echoes, plus ringing and receiver self-noise: bin powers (n, N)."""
     r_bin = (np.arange(bins.n) + 0.5) * bins.dr_m
     if eff.speckle and rng is not None:
@@ -1777,7 +1816,7 @@ def _randomise(P, bins: _Bins, echo: EchoModel, eff: MsisEffects, rng: np.random
     return P
 
 
-def _quantise(P, preset: MsisPreset) -> np.ndarray:
+def _quantise(P: np.ndarray, preset: MsisPreset) -> np.ndarray:
     """Bin powers → counts: ``round((10 log10 P − db_low) (2^bits − 1) / db_span)`` clipped to 0..2^bits−1."""
     with np.errstate(divide="ignore"):
         L = 10.0 * np.log10(P)
@@ -1786,7 +1825,8 @@ def _quantise(P, preset: MsisPreset) -> np.ndarray:
     return np.clip(q, 0, preset.max_count).astype(np.uint8)
 
 
-def _aeration_bursts(n_beams: int, preset: MsisPreset, rng: np.random.Generator):
+def _aeration_bursts(n_beams: int, preset: MsisPreset, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Random aeration bursts over the recording: (beam, r0, r1, power) of every beam in a burst."""
     e = preset.echo
     lam = e.aeration_per_turn * n_beams / preset.beams_per_turn
@@ -1796,7 +1836,10 @@ def _aeration_bursts(n_beams: int, preset: MsisPreset, rng: np.random.Generator)
     centre = rng.uniform(*e.aeration_range_m, size=k)
     width = rng.uniform(*e.aeration_width_m, size=k)
     lvl = e.aeration_db + 3.0 * rng.standard_normal(k)
-    beam, r0, r1, p = [], [], [], []
+    beam: list[np.ndarray] = []
+    r0: list[np.ndarray] = []
+    r1: list[np.ndarray] = []
+    p: list[np.ndarray] = []
     for i in range(k):
         b = np.arange(start[i], min(n_beams, start[i] + length[i]))
         beam.append(b)
@@ -1809,7 +1852,7 @@ def _aeration_bursts(n_beams: int, preset: MsisPreset, rng: np.random.Generator)
     return np.concatenate(beam), np.concatenate(r0), np.concatenate(r1), np.concatenate(p)
 
 
-def _check_path(scene: MsisScene, t_s, x_world_sonar, zs: float) -> None:
+def _check_path(scene: MsisScene, t_s: ArrayLike, x_world_sonar: np.ndarray, zs: float) -> None:
     """Refuse a sonar path that crosses a wall at the sonar's depth or starts inside a solid."""
     lo, hi = scene.seg_z_range_m()
     span = (lo <= zs) & (hi >= zs)
@@ -1821,8 +1864,9 @@ def _check_path(scene: MsisScene, t_s, x_world_sonar, zs: float) -> None:
     if P.shape[0] >= 2:
         a, b = P[:-1], P[1:]
 
-        def cross(u, v):
-            return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+        def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+            z: np.ndarray = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+            return z
         moved = np.hypot(*(b - a).T) > 0
         a, b, tt = a[moved], b[moved], np.asarray(t_s)[:-1][moved]
         if a.shape[0]:
@@ -1927,14 +1971,14 @@ class SimResult:
     noise_free: bool
     effects: MsisEffects
     dr_noise: DeadReckoningNoise
-    dvl: dict
-    n_subrays: tuple
+    dvl: dict[str, Any]
+    n_subrays: tuple[int, int]
 
     def beams_at_nominal_sound_speed(self) -> Beams:
         """The beams as the head's driver publishes them: bins ranged at 1500 m/s (e.g. in a bag)."""
         return self.beams.with_sound_speed(NOMINAL_SOUND_SPEED_M_S)
 
-    def truth_arrays(self) -> dict:
+    def truth_arrays(self) -> dict[str, Any]:
         """Per-beam ground truth as named arrays (for ``truth.npz``): (N,) and (N, k) arrays of the
         beams, the scene's segments (S, 2), and the dead-reckoning sensor samples ``dvl_*`` (M,)."""
         return {"time_s": self.beams.time_s, "head_units": self.head_units, "bearing_rad": self.beams.bearing_rad,
@@ -1946,7 +1990,7 @@ class SimResult:
                 "seg_wall": self.scene.seg_wall,
                 **{f"dvl_{k}": v for k, v in self.dvl.items()}}
 
-    def truth_dict(self) -> dict:
+    def truth_dict(self) -> dict[str, Any]:
         """Scene truth, settings and a summary of the per-beam truth (for ``truth.json``)."""
         from ulscal import __version__
 
@@ -1981,7 +2025,7 @@ class SimResult:
         }
 
 
-def _check_revolutions(revolutions) -> float:
+def _check_revolutions(revolutions: float) -> float:
     """``revolutions`` as a float, refused unless finite and > 0 (turns, or sweeps in sector mode)."""
     try:
         revolutions = float(revolutions)
@@ -2000,7 +2044,7 @@ def _sonar_depth(scene: MsisScene, sonar_depth_m: float | None) -> float:
     return zs
 
 
-def _sim_trajectory(trajectory, scene: MsisScene, speed_m_s: float | None) -> "Trajectory":
+def _sim_trajectory(trajectory: Trajectory | str, scene: MsisScene, speed_m_s: float | None) -> "Trajectory":
     """A `Trajectory` as given, or the scene's of a named kind (``speed_m_s``: only for a named one)."""
     if not isinstance(trajectory, Trajectory):
         return trajectory_from_name(str(trajectory), scene, speed_m_s=speed_m_s)
@@ -2009,7 +2053,7 @@ def _sim_trajectory(trajectory, scene: MsisScene, speed_m_s: float | None) -> "T
     return trajectory
 
 
-def _sim_mounting(scene: MsisScene, x_vehicle_sonar) -> np.ndarray:
+def _sim_mounting(scene: MsisScene, x_vehicle_sonar: ArrayLike | None) -> np.ndarray:
     """(3,) float64 mounting ``(x_m, y_m, theta_rad)`` of the sonar on the vehicle (default: the scene's)."""
     xvs = scene.x_vehicle_sonar if x_vehicle_sonar is None else np.asarray(x_vehicle_sonar, dtype=np.float64)
     if xvs.shape != (3,) or not np.all(np.isfinite(xvs)):
@@ -2026,7 +2070,8 @@ def _sim_effects(noise_free: bool, effects: MsisEffects | None,
     return eff, dr_noise or DeadReckoningNoise()
 
 
-def _ping_schedule(preset: MsisPreset, revolutions: float, t0_s: float):
+def _ping_schedule(preset: MsisPreset, revolutions: float, t0_s: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The pings of a recording: head angles, bearings and times.
 
     Returns
@@ -2041,6 +2086,7 @@ def _ping_schedule(preset: MsisPreset, revolutions: float, t0_s: float):
     if preset.mode == "continuous":
         n_beams = max(1, int(round(revolutions * preset.beams_per_turn)))
     else:
+        assert preset.sector_units is not None      # MsisPreset.__post_init__ refuses a sector scan without them
         m = ((int(preset.sector_units[1]) - int(preset.sector_units[0])) % GRAD16_PER_TURN) // preset.step_units
         n_beams = int(round(revolutions * m)) + 1
     units = head_angle_units(n_beams, preset.step_units, mode=preset.mode, sector_units=preset.sector_units)
@@ -2051,8 +2097,8 @@ def _ping_schedule(preset: MsisPreset, revolutions: float, t0_s: float):
     return units, head_rad, bearing, t
 
 
-def _vehicle_poses(scene: MsisScene, trajectory: "Trajectory", xvs: np.ndarray, t, t0_s: float, zs: float,
-                   dr_noise: DeadReckoningNoise, seed: int):
+def _vehicle_poses(scene: MsisScene, trajectory: "Trajectory", xvs: np.ndarray, t: np.ndarray, t0_s: float, zs: float,
+                   dr_noise: DeadReckoningNoise, seed: int) -> tuple[np.ndarray, np.ndarray, Poses, dict[str, Any]]:
     """True poses at the pings, the dead reckoning (random stream ``[seed, 1]``), and the path checked.
 
     Parameters
@@ -2085,7 +2131,7 @@ def _vehicle_poses(scene: MsisScene, trajectory: "Trajectory", xvs: np.ndarray, 
     return x_wv, x_ws, poses_dr, dvl
 
 
-def _render_intensity(scene: MsisScene, preset: MsisPreset, x_ws: np.ndarray, az, zs: float, sub: _SubRays,
+def _render_intensity(scene: MsisScene, preset: MsisPreset, x_ws: np.ndarray, az: np.ndarray, zs: float, sub: _SubRays,
                       bins: _Bins, eff: MsisEffects, seed: int, noise_free: bool,
                       progress: Callable[[int], None] | None) -> np.ndarray:
     """The recorded counts of every beam: aeration bursts (random stream ``[seed, 2]``), echoes, then
@@ -2125,8 +2171,8 @@ def _render_intensity(scene: MsisScene, preset: MsisPreset, x_ws: np.ndarray, az
     return inten
 
 
-def _sim_beams(preset: MsisPreset, scene: MsisScene, seed: int, noise_free: bool, t, head_rad, inten,
-               bins: _Bins, c: float) -> Beams:
+def _sim_beams(preset: MsisPreset, scene: MsisScene, seed: int, noise_free: bool, t: np.ndarray, head_rad: np.ndarray,
+               inten: np.ndarray, bins: _Bins, c: float) -> Beams:
     """The simulated `Beams`: times (K,) s, head angles (K,) rad, counts (K, N), bins at the true
     sound speed ``c`` (m/s)."""
     info = SonarInfo(model=preset.model, frequency_hz=preset.frequency_hz, beamwidth_h_rad=preset.beamwidth_h_rad,
@@ -2134,16 +2180,20 @@ def _sim_beams(preset: MsisPreset, scene: MsisScene, seed: int, noise_free: bool
                      bearing_offset_rad=math.radians(preset.bearing_offset_deg),
                      source=f"ulscal.sim.msis:{preset.name}:{scene.name}:seed={seed}"
                             + (":noise_free" if noise_free else ""))
-    return Beams(time_s=t, head_angle_rad=head_rad, intensity=inten, n_bins=bins.n, range_m=bins.n * bins.dr_m,
-                 bin_length_m=bins.dr_m, db_low=preset.db_low, db_span=preset.db_span, gain=preset.gain,
-                 ad_interval_s=bins.tau_s, bits=preset.bits, sound_speed_m_s=c, info=info)
+    # Beams broadcasts these scalars to per-beam arrays (__post_init__); its fields are typed as what they become
+    return Beams(time_s=t, head_angle_rad=head_rad, intensity=inten,
+                 n_bins=bins.n, range_m=bins.n * bins.dr_m,  # type: ignore[arg-type]
+                 bin_length_m=bins.dr_m, db_low=preset.db_low, db_span=preset.db_span,  # type: ignore[arg-type]
+                 gain=preset.gain, ad_interval_s=bins.tau_s,  # type: ignore[arg-type]
+                 bits=preset.bits, sound_speed_m_s=c, info=info)
 
 
-def simulate_msis(scene, preset, *, revolutions: float = 1.0, trajectory="static", speed_m_s: float | None = None,
+def simulate_msis(scene: MsisScene | str, preset: MsisPreset | str, *, revolutions: float = 1.0,
+                  trajectory: Trajectory | str = "static", speed_m_s: float | None = None,
                   seed: int = 0, noise_free: bool = False, water: Water | None = None,
-                  sonar_depth_m: float | None = None, x_vehicle_sonar=None, tilt_deg: float = 0.0,
+                  sonar_depth_m: float | None = None, x_vehicle_sonar: ArrayLike | None = None, tilt_deg: float = 0.0,
                   effects: MsisEffects | None = None, dr_noise: DeadReckoningNoise | None = None,
-                  n_subrays: tuple = (9, 15), t0_s: float = 1.6e9,
+                  n_subrays: tuple[int, int] = (9, 15), t0_s: float = 1.6e9,
                   progress: Callable[[int], None] | None = None) -> SimResult:
     """Simulate an MSIS recording with its exact ground truth.
 
@@ -2245,7 +2295,7 @@ def simulate_msis(scene, preset, *, revolutions: float = 1.0, trajectory="static
 OUTPUT_WRITERS: dict[str, Callable[[SimResult, Path], object]] = {}
 
 
-def write_seanet(result: SimResult, path) -> Path:
+def write_seanet(result: SimResult, path: StrPath) -> Path:
     """The recording as the SeaNet byte stream the head would send (mtHeadData replies, the
     preset's limits and step); read it back with the true sound speed of ``truth.json``."""
     from ulscal.msis.seanet_beams import write_seanet_stream
@@ -2265,8 +2315,8 @@ OUTPUT_WRITERS["beams.seanet"] = write_seanet
 DATASET_FILES = ("beams.bag", "beams.npz", "truth.json", "truth.npz", "poses_true.csv", "poses_dr.csv")
 
 
-def write_msis_dataset(result: SimResult, out_dir, *, force: bool = False,
-                       extra_writers: dict | None = None) -> dict[str, Path]:
+def write_msis_dataset(result: SimResult, out_dir: StrPath, *, force: bool = False,
+                       extra_writers: dict[str, Any] | None = None) -> dict[str, Path]:
     """Write a simulated recording and its truth into a folder.
 
     Files: ``beams.bag`` (ROS1, the preset's driver layout, bins ranged at the nominal 1500 m/s as

@@ -13,12 +13,23 @@ with a scanner mounting pose), for ``ulscal sim scan --scene``, ``ulscal sim-dev
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.errors import UlscalError
 from ulscal.geometry.raycast import MeshRaycaster, RayHits
 from ulscal.geometry.transforms import apply_points, invert
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable, Mapping, Sequence
+
+    from numpy.typing import ArrayLike
+
+    from ulscal.jigs.models import JigModel, JigObject, TargetPlacement
+
+    #: An albedo texture: points in the scene frame (N, 3) → albedo (N,).
+    Texture = Callable[[np.ndarray], np.ndarray]
 
 __all__ = ["Material", "Scene", "RayHits", "SceneSpecError", "scene_from_spec", "SCENE_SPEC_GRAMMAR"]
 
@@ -56,8 +67,9 @@ class Scene:
         Object names (for ground truth and reports).
     """
 
-    def __init__(self, vertices, triangles, object_index, materials, T_body_scene=None, names=None,
-                 textures=None):
+    def __init__(self, vertices: ArrayLike, triangles: ArrayLike, object_index: ArrayLike,
+                 materials: Iterable[Material], T_body_scene: ArrayLike | None = None,
+                 names: Iterable[str] | None = None, textures: Mapping[int, Texture] | None = None) -> None:
         V = np.asarray(vertices, dtype=np.float64)
         self.T_body_scene = np.eye(4) if T_body_scene is None else np.asarray(T_body_scene, dtype=np.float64)
         self.T_scene_body = invert(self.T_body_scene)
@@ -77,19 +89,19 @@ class Scene:
         self.raycaster = MeshRaycaster(V, self.triangles, self.object_index)
 
     @classmethod
-    def from_jig(cls, jig, T_body_jig) -> "Scene":
+    def from_jig(cls, jig: JigModel, T_body_jig: ArrayLike) -> "Scene":
         """Scene of a `ulscal.jigs.models.JigModel` placed at ``T_body_jig``.
 
         Printed targets (``jig.targets``) become albedo textures of the plates they are
         printed on, so a laser line crossing a chessboard is dark on the black squares."""
         m = jig.mesh()
 
-        def mat(o):
-            g = o.material.get if isinstance(o.material, dict) else (lambda k, d: getattr(o.material, k, d))
+        def mat(o: JigObject) -> Material:
+            g: Callable[[str, float], Any] = o.material.get if isinstance(o.material, dict) else (lambda k, d: getattr(o.material, k, d))
             return Material(float(g("albedo", 0.6)), float(g("specular_f0", 0.04)))
 
         names = [o.name for o in jig.objects]
-        textures = {}
+        textures: dict[int, list[TargetPlacement]] = {}
         for tp in getattr(jig, "targets", ()) or ():
             if tp.plate in names:
                 textures.setdefault(names.index(tp.plate), []).append(tp)
@@ -99,7 +111,7 @@ class Scene:
     def albedo_at(self, obj: np.ndarray, p_body: np.ndarray) -> np.ndarray:
         """Diffuse albedo of hit points (objects ``obj`` (N,), points (N, 3) in the body frame)."""
         obj = np.asarray(obj)
-        a = self.albedo[np.maximum(obj, 0)].copy()
+        a: np.ndarray = self.albedo[np.maximum(obj, 0)].copy()
         for k, fn in self.textures.items():
             sel = np.flatnonzero(obj == k)
             if sel.size:
@@ -120,18 +132,18 @@ class Scene:
         V[:, 0] += distance_m
         return cls(V, [[0, 1, 2], [0, 2, 3]], [0, 0], [material or Material()], names=["wall"])
 
-    def cast(self, o, d, *, t_max=np.inf) -> RayHits:
+    def cast(self, o: ArrayLike, d: ArrayLike, *, t_max: float = np.inf) -> RayHits:
         """First hits of rays ``o + t d`` (body frame, d unit) with ``0 < t < t_max``
         (`MeshRaycaster.cast`)."""
         return self.raycaster.cast(o, d, t_max=t_max)
 
-    def occluded(self, p_from, p_to, *, eps_m: float = 1e-5) -> np.ndarray:
+    def occluded(self, p_from: ArrayLike, p_to: ArrayLike, *, eps_m: float = 1e-5) -> np.ndarray:
         """True where the segment from ``p_from`` to ``p_to`` (both (N, 3)) meets the scene before
         ``eps_m`` short of its end (`MeshRaycaster.occluded`)."""
         return self.raycaster.occluded(p_from, p_to, eps_m=eps_m)
 
 
-def scene_from_spec(spec: str) -> tuple[Scene, dict]:
+def scene_from_spec(spec: str) -> tuple[Scene, dict[str, Any]]:
     """A body-frame `Scene` from a text spec (`SCENE_SPEC_GRAMMAR`), with a description of it.
 
     Parameters
@@ -173,9 +185,9 @@ def scene_from_spec(spec: str) -> tuple[Scene, dict]:
     return Scene.from_jig(jig, T_body_jig), {"kind": jig.kind, "name": jig.name, "T_body_jig": T_body_jig.tolist()}
 
 
-def _printed_texture(placements, plate_albedo: float):
+def _printed_texture(placements: Sequence[TargetPlacement], plate_albedo: float) -> Texture:
     """Albedo function of a plate carrying printed targets: the print where it is, else the plate."""
-    def fn(p_scene):
+    def fn(p_scene: np.ndarray) -> np.ndarray:
         a = np.full(p_scene.shape[0], plate_albedo)
         for tp in placements:
             p_board = apply_points(invert(np.asarray(tp.T_rig_board)), p_scene)

@@ -8,13 +8,22 @@ demo and the notebooks all build their emulator with it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+
+    from ulscal.sim.emulator import EmulatedScanner, ProfileSource
+
 __all__ = ["build_emulator"]
 
 
 def build_emulator(*, device: str, scene: str, source: str, seed: int, temperature_c: float, salinity_psu: float,
-                   water_type: str, baud: int, pace: bool = True, address: int = 1, serial_number=None,
-                   held: int = 2048, motion_steps_per_s=None, frame_rate_hz=None, faults=(), truth_dir=None,
-                   tcp_port=None, host: str = "127.0.0.1", render_workers: int = 1):
+                   water_type: str, baud: int, pace: bool = True, address: int = 1, serial_number: str | None = None,
+                   held: int = 2048, motion_steps_per_s: float | None = None, frame_rate_hz: float | None = None,
+                   faults: Sequence[str] = (), truth_dir: StrPath | None = None, tcp_port: int | None = None,
+                   host: str = "127.0.0.1", render_workers: int = 1) -> EmulatedScanner:
     """An `ulscal.sim.emulator.EmulatedScanner` on a pty (``tcp_port`` None) or a TCP port (not started).
 
     Parameters
@@ -67,6 +76,7 @@ def build_emulator(*, device: str, scene: str, source: str, seed: int, temperatu
 
     dev = load_device(device)
     fc = parse_fault_specs(faults)
+    src: ProfileSource
     if source == "synthetic":
         src = SyntheticSource.for_device(dev, seed=seed)
     else:

@@ -10,18 +10,23 @@ from __future__ import annotations
 
 import json
 from functools import lru_cache
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.calib.station import DEFAULT_RIG_SLIDES_M, STATION_SCHEMA
 
+if TYPE_CHECKING:
+    from _typeshed import StrPath
+
 __all__ = ["simulate_station"]
 
 
-def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, n_boards: int = 14,
+def simulate_station(device_name: str, out_dir: StrPath, *, rig_name: str | None = None, n_boards: int = 14,
                      board_target: str = "chessboard:9x6:30mm", seed: int = 0, progress: bool = True,
-                     rig_slides=DEFAULT_RIG_SLIDES_M, workers: int | None = 1) -> Path:
+                     rig_slides: Sequence[float] = DEFAULT_RIG_SLIDES_M, workers: int | None = 1) -> Path:
     """Render the station's images on the virtual scanner (true device = the profile).
 
     Parameters
@@ -102,7 +107,7 @@ def simulate_station(device_name: str, out_dir, *, rig_name: str | None = None, 
 
 
 @lru_cache(maxsize=4)
-def _station_models(device_name: str, rig_name: str, board_target: str):
+def _station_models(device_name: str, rig_name: str, board_target: str) -> tuple[Any, Any, Any, Any, Any]:
     from ulscal.calib.head import load_head_fixture
     from ulscal.jigs.models import load_jig
     from ulscal.jigs.targets import parse_target
@@ -114,7 +119,8 @@ def _station_models(device_name: str, rig_name: str, board_target: str):
             load_head_fixture(f"head_fixture_{dev.name}"), HeadKinematics.from_head_spec(dev.head))
 
 
-def _render_station_view(out: Path, ctx: tuple, kind: str, k: int, what):
+def _render_station_view(out: Path, ctx: tuple[str, str, str, int], kind: str, k: int,
+                         what: Any) -> dict[str, Any] | None:
     """Render and write one station view (a worker's job); returns its entry in station.json."""
     from ulscal.geometry.transforms import invert
     from ulscal.sim.output import write_png

@@ -29,6 +29,7 @@ none. The reconstruction back-projects pixels; nothing here calls `FlatPort.back
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -41,6 +42,14 @@ from ulscal.sim.sensor import expose, speckle_grains_per_pixel
 from ulscal.sim.splat import splat, splat_smooth
 from ulscal.sim.trace import trace_out_through_port
 from ulscal.sim.water_types import WaterType, get_water_type
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from numpy.typing import ArrayLike
+
+    from ulscal.optics.flatport import FlatPort
+    from ulscal.scanner.device import DeviceProfile
 
 __all__ = ["VirtualScanner", "StripeFrame", "StripeGroundTruth"]
 
@@ -81,7 +90,7 @@ class StripeGroundTruth:
     expected_e: np.ndarray
     n_crossings: np.ndarray
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
     @classmethod
@@ -147,9 +156,9 @@ class VirtualScanner:
         twice shows the same speckle; averaging frames does not remove it, as in reality).
     """
 
-    def __init__(self, device, scene: Scene, *, water: Water | None = None, water_type: str = "clear",
+    def __init__(self, device: DeviceProfile, scene: Scene, *, water: Water | None = None, water_type: str = "clear",
                  ambient_e: float = 40.0, oversample: int = 4, backscatter: bool = True, medium: str = "water",
-                 speckle_seed: int = 0):
+                 speckle_seed: int = 0) -> None:
         if medium not in ("water", "air"):
             raise ValueError(f"medium must be 'water' or 'air'; got {medium!r}")
         self.device = device
@@ -160,6 +169,8 @@ class VirtualScanner:
         self.oversample = int(oversample)
         self.speckle_seed = int(speckle_seed)
         lam = device.laser.wavelength_nm
+        self.cam_port: FlatPort | None
+        self.window: FlatPort | None
         if medium == "water":
             self.water_type = get_water_type(water_type)
             self.n_water = self.water.refractive_index(lam)
@@ -186,13 +197,13 @@ class VirtualScanner:
         self.fan_angle_rad = fan
 
     # ------------------------------------------------------------------ geometry
-    def poses(self, angle_deg_or_T):
+    def poses(self, angle_deg_or_T: float | ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """``(T_body_cam, T_body_laser)`` at a true head angle (degrees) or a head pose (4×4)."""
         T = np.asarray(angle_deg_or_T, dtype=float)
         T_body_head = T if T.shape == (4, 4) else self.kin.T_body_head(float(T))
         return T_body_head @ self.device.T_head_cam, T_body_head @ self.device.T_head_laser
 
-    def _project(self, p_cam):
+    def _project(self, p_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Forward projection of camera-frame points: (in-air ray, pixels, valid)."""
         if self.cam_port is None:
             nrm = np.linalg.norm(p_cam, axis=1, keepdims=True)
@@ -203,7 +214,8 @@ class VirtualScanner:
         q, ok2 = self.camera.project(v)
         return v, q, ok & ok2
 
-    def _fan(self, phi, T_body_laser):
+    def _fan(self, phi: np.ndarray, T_body_laser: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Trace fan rays (angles in air, rad) out of the window; body-frame rays in water."""
         d_l = np.column_stack([np.sin(phi), np.zeros_like(phi), np.cos(phi)])
         if self.window is None:
@@ -213,7 +225,8 @@ class VirtualScanner:
         air_glass_len = np.linalg.norm(o_w, axis=1)
         return (apply_points(T_body_laser, o_w), apply_directions(T_body_laser, d_w), T_win, ok, air_glass_len)
 
-    def _observe(self, p_body, T_cam_body, T_body_cam, check_occlusion=True):
+    def _observe(self, p_body: np.ndarray, T_cam_body: np.ndarray, T_body_cam: np.ndarray, check_occlusion: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Project body points into the camera through the port; visibility and return path."""
         p_cam = apply_points(T_cam_body, p_body)
         v_cam, q, ok = self._project(p_cam)
@@ -231,11 +244,11 @@ class VirtualScanner:
         L_ret = np.linalg.norm(p_cam - o_exit, axis=1)
         return q, v_cam, o_exit, L_ret, T_port, ok
 
-    def _in_image(self, q, margin=0.0):
+    def _in_image(self, q: np.ndarray, margin: float = 0.0) -> np.ndarray:
         W, H = self.camera.width_px, self.camera.height_px
         return (q[:, 0] >= -0.5 + margin) & (q[:, 0] <= W - 0.5 - margin) & (q[:, 1] >= -0.5 + margin) & (q[:, 1] <= H - 0.5 - margin)
 
-    def _centre_samples(self, angle_deg: float, phi: np.ndarray):
+    def _centre_samples(self, angle_deg: float | np.ndarray, phi: np.ndarray) -> dict[str, Any]:
         """Everything about the fan's centre-sheet hits for fan angles ``phi``."""
         T_body_cam, T_body_laser = self.poses(angle_deg)
         T_cam_body = invert(T_body_cam)
@@ -250,7 +263,8 @@ class VirtualScanner:
                     T_port=T_port, vis=vis)
 
     # ------------------------------------------------------------------ radiometry
-    def _radiometry(self, s, dphi, exposure_us):
+    def _radiometry(self, s: dict[str, Any], dphi: np.ndarray, exposure_us: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Expected photoelectrons of each centre sample (before the thickness split)."""
         dev = self.device
         c = self.water_type.attenuation_per_m
@@ -273,14 +287,15 @@ class VirtualScanner:
         e = P_coll * exposure_us * 1e-6 * dev.sensor.quantum_efficiency / self.photon_j
         return np.where(s["vis"], e, 0.0), cos_i, L_laser
 
-    def _blur_sigma_px(self, p_cam):
+    def _blur_sigma_px(self, p_cam: np.ndarray) -> np.ndarray:
         """Lens PSF combined with defocus for points at camera-frame positions (m)."""
         opt = self.device.optics
         z_app = np.maximum(p_cam[:, 2], 1e-3) / self.n_water          # apparent (air-equivalent) distance
         z_focus = opt.focus_distance_m / self.n_water
         blur_diam_m = self.pupil_diam_m * self.focal_m * np.abs(1.0 / z_app - 1.0 / z_focus)
         sigma_defocus = blur_diam_m / 4.0 / self.pitch_m
-        return np.sqrt(opt.psf_sigma_px**2 + sigma_defocus**2)
+        sigma_px: np.ndarray = np.sqrt(opt.psf_sigma_px**2 + sigma_defocus**2)
+        return sigma_px
 
     # ------------------------------------------------------------------ rendering
     def render(self, step: int, direction: int = 1, *, laser: bool = True, noise: bool = True,
@@ -293,9 +308,9 @@ class VirtualScanner:
         f.step, f.direction = int(step), int(direction)
         return f
 
-    def render_at_angle(self, angle_deg, *, laser: bool = True, noise: bool = True,
+    def render_at_angle(self, angle_deg: float | np.ndarray, *, laser: bool = True, noise: bool = True,
                         rng: np.random.Generator | None = None, exposure_us: float | None = None,
-                        ground_truth: bool = True, extra_e=None) -> StripeFrame:
+                        ground_truth: bool = True, extra_e: ArrayLike | None = None) -> StripeFrame:
         """Render the frame at a true head angle (degrees) or at a head pose ``T_body_head`` (4×4).
 
         ``extra_e`` (H, W) adds expected photoelectrons of other incoherent light (e.g. the
@@ -335,7 +350,7 @@ class VirtualScanner:
         return StripeFrame(img, 0, 0, ang, T_bh, laser, exp_us, gt, laser_e)
 
     def auto_exposure_us(self, angle_deg: float, target_fraction: float = 0.6,
-                         limits_us: tuple = (20.0, 50_000.0)) -> float:
+                         limits_us: tuple[float, float] = (20.0, 50_000.0)) -> float:
         """Exposure that puts the brightest expected stripe pixel at ``target_fraction`` of the
         sensor's range (what the scanner's exposure control does before a scan)."""
         dev = self.device
@@ -347,8 +362,8 @@ class VirtualScanner:
         t = dev.sensor.exposure_us * target_fraction * full / peak
         return float(np.clip(t, *limits_us))
 
-    def scan(self, steps, directions, *, noise: bool = True, seed: int = 0, exposure_us: float | None = None,
-             laser_off_every: int = 0, ground_truth: bool = True):
+    def scan(self, steps: ArrayLike, directions: ArrayLike, *, noise: bool = True, seed: int = 0, exposure_us: float | None = None,
+             laser_off_every: int = 0, ground_truth: bool = True) -> Iterator[StripeFrame]:
         """Render a scan: yields one `StripeFrame` per (step, direction), deterministic for a seed.
 
         ``laser_off_every > 0`` also yields a laser-off frame before every N-th laser frame
@@ -362,13 +377,13 @@ class VirtualScanner:
             yield self.render(int(st), int(di), noise=noise, rng=rng, exposure_us=exposure_us,
                               ground_truth=ground_truth)
 
-    def _ambient(self, exposure_us):
+    def _ambient(self, exposure_us: float) -> np.ndarray:
         H, W = self.camera.height_px, self.camera.width_px
         scale = exposure_us / self.device.sensor.exposure_us
         v = (np.arange(H) / max(H - 1, 1))[:, None]
         return np.broadcast_to(self.ambient_e * scale * (1.2 - 0.4 * v), (H, W)).copy()
 
-    def _splat_beam(self, out, s, e, L_laser):
+    def _splat_beam(self, out: np.ndarray, s: dict[str, Any], e: np.ndarray, L_laser: np.ndarray) -> None:
         """Lay the beam's Gaussian thickness on the surface as sub-samples and splat them."""
         vis = np.flatnonzero(s["vis"] & (e > 0))
         if vis.size == 0:
@@ -404,7 +419,7 @@ class VirtualScanner:
         sig = np.repeat(blur, K)
         splat(out.shape, q[ok], w[ok], sig[ok], out=out)
 
-    def _splat_backscatter(self, out, s, dphi, exposure_us):
+    def _splat_backscatter(self, out: np.ndarray, s: dict[str, Any], dphi: np.ndarray, exposure_us: float) -> None:
         """Glow of the laser sheet in the water: single scattering toward the camera."""
         wt = self.water_type
         beta = wt.backscatter_per_m / (2.0 * np.pi)          # 1/(m sr), flat over the back hemisphere
@@ -451,7 +466,8 @@ class VirtualScanner:
         out += uniform_filter(up, size=f, mode="nearest")
 
     # ------------------------------------------------------------------ ground truth
-    def _ground_truth(self, angle_deg, phi, s, e, cos_i) -> StripeGroundTruth:
+    def _ground_truth(self, angle_deg: float | np.ndarray, phi: np.ndarray, s: dict[str, Any], e: np.ndarray,
+                      cos_i: np.ndarray) -> StripeGroundTruth:
         q, vis, obj = s["q"], s["vis"], s["hits"].obj
         v = q[:, 1]
         i = np.arange(phi.size - 1)

@@ -17,6 +17,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import math
 from pathlib import Path
 
@@ -25,12 +27,23 @@ import numpy as np
 from ulscal.capture.rawfile import CaptureHeader, RawCaptureWriter, ScanPlan
 from ulscal.protocol.profile import LOW_SNR, VALID, ProfileRecord
 
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+
+    from _typeshed import StrPath
+
+    from ulscal.calib.calfile import Calibration
+    from ulscal.scanner.device import PortSpec
+    from ulscal.optics.water import Water
+    from ulscal.scanner.device import DeviceProfile
+    from ulscal.sim.scene import Scene
+
 __all__ = ["true_calibration", "ground_truth_profiles", "wall_stripe_table", "write_synthetic_capture"]
 
 _DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
 
 
-def true_calibration(device, *, serial_number: str | None = None):
+def true_calibration(device: DeviceProfile, *, serial_number: str | None = None) -> Calibration:
     """A calibration document with the true parameters of a (virtual) device.
 
     Parameters
@@ -55,7 +68,7 @@ def true_calibration(device, *, serial_number: str | None = None):
         raise ValueError(f"device {device.name}: {nd} distortion coefficients; a calibration file holds 5 or 8")
     src = f"device_profile:{device.name} (true values)"
 
-    def port(p):
+    def port(p: PortSpec) -> dict[str, Any]:
         return {"normal_head": p.normal_head, "distance_m": p.distance_m,
                 "layers": [{"thickness_m": t, "material": m} for t, m in p.layers]}
 
@@ -88,8 +101,9 @@ def true_calibration(device, *, serial_number: str | None = None):
     return Calibration(doc)
 
 
-def ground_truth_profiles(device, scene, steps, directions, *, water=None, start_index: int = 0,
-                          frame_period_us: int = 40_000):
+def ground_truth_profiles(device: DeviceProfile, scene: Scene, steps: Sequence[int], directions: Sequence[int], *,
+                          water: Water | None = None, start_index: int = 0, frame_period_us: int = 40_000
+                          ) -> tuple[list[ProfileRecord], list[dict[str, np.ndarray]], float]:
     """Exact stripe profiles of the virtual scanner and the true point of every stripe row.
 
     Parameters
@@ -121,7 +135,8 @@ def ground_truth_profiles(device, scene, steps, directions, *, water=None, start
     H = device.camera.height_px
     gain = device.sensor.gain_e_per_dn
     exposure = float(device.sensor.exposure_us)
-    records, truth = [], []
+    records: list[ProfileRecord] = []
+    truth: list[dict[str, np.ndarray]] = []
     for k, (s, d) in enumerate(zip(steps, directions)):
         f = vs.render(int(s), int(d), noise=False)
         u = np.zeros(H)
@@ -136,7 +151,8 @@ def ground_truth_profiles(device, scene, steps, directions, *, water=None, start
     return records, truth, vs.n_water
 
 
-def wall_stripe_table(device, distances_m, *, water=None):
+def wall_stripe_table(device: DeviceProfile, distances_m: Iterable[float], *, water: Water | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact stripes of a flat wall facing the head at angle 0, at several distances.
 
     Returns
@@ -162,15 +178,16 @@ def wall_stripe_table(device, distances_m, *, water=None):
     return dist, U, V
 
 
-def _range_profile(theta_rad):
+def _range_profile(theta_rad: float) -> float:
     """The smooth wall distance ``D(θ)`` (m) of `write_synthetic_capture`, 0.5–1.5 m."""
-    return 1.0 + 0.35 * np.sin(3.0 * theta_rad) + 0.15 * np.cos(7.0 * theta_rad + 0.4)
+    D: float = 1.0 + 0.35 * np.sin(3.0 * theta_rad) + 0.15 * np.cos(7.0 * theta_rad + 0.4)
+    return D
 
 
-def write_synthetic_capture(path, device, *, sector_deg=(-85.0, 85.0), step_deg: float | None = None,
+def write_synthetic_capture(path: StrPath, device: DeviceProfile, *, sector_deg: tuple[float, float] = (-85.0, 85.0), step_deg: float | None = None,
                             calibration_checksum: str | None = None, temperature_c: float = 10.0,
                             salinity_psu: float = 35.0, noise_px: float = 0.1, quantize_px: float | None = None,
-                            seed: int = 0, fsync: str = "never") -> dict:
+                            seed: int = 0, fsync: str = "never") -> dict[str, Any]:
     """Write a full-size plausible capture (see the module docstring).
 
     Parameters

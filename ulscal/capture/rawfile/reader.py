@@ -8,6 +8,21 @@ The format reference and the reader's guarantees are in the docstring of `ulscal
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any, BinaryIO, Literal, cast
+
+if TYPE_CHECKING:
+    from collections.abc import Generator, Iterable, Iterator
+
+    from _typeshed import StrPath
+
+    from ulscal.protocol.profile import ProfileRecord
+
+    #: An intact record: ``(record type, payload, offset just after it)``.
+    _Record = tuple[int, bytes, int]
+    #: What `ProfileStream` yields: a `ProfileRecord`, or a list of them (``chunk_profiles``).
+    _StreamItem = ProfileRecord | list[ProfileRecord]
+
+
 import json
 import os
 import struct
@@ -49,14 +64,14 @@ class DamagedRegion:
     nbytes: int
     reason: str
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"offset": self.offset, "nbytes": self.nbytes, "reason": self.reason}
 
 
 class _Source:
     """Buffered random access to the first ``size`` bytes of a file (one 1 MiB window)."""
 
-    def __init__(self, f, size: int, block: int = _READ_BLOCK):
+    def __init__(self, f: BinaryIO, size: int, block: int = _READ_BLOCK) -> None:
         self.f, self.size, self.block = f, size, block
         self.buf, self.off = b"", 0
 
@@ -80,7 +95,7 @@ class _Source:
         return -1
 
 
-def _probe(src: _Source, off: int):
+def _probe(src: _Source, off: int) -> tuple[str, _Record | None]:
     """``(status, (rtype, payload, end))`` of the record starting at ``off``."""
     h = src.read(off, _FRAME.size)
     if len(h) < _FRAME.size:
@@ -101,13 +116,13 @@ def _probe(src: _Source, off: int):
     return "ok", (rtype, body[:n], end)
 
 
-def _records(src: _Source, start: int):
+def _records(src: _Source, start: int) -> Iterator[tuple[str, int, _Record | tuple[int, str]]]:
     """Yield ``("record", offset, (rtype, payload, end))``, ``("damaged", offset, nbytes,
     reason)`` and, last, possibly ``("torn", offset, nbytes, reason)``."""
     pos = start
     while pos < src.size:
         status, rec = _probe(src, pos)
-        if status == "ok":
+        if rec is not None:  # status "ok"
             yield "record", pos, rec
             pos = rec[2]
             continue
@@ -167,16 +182,16 @@ class CaptureSummary:
     format_version: int | None = None
     header: CaptureHeader | None = None
     n_profiles: int = 0
-    indices: frozenset = frozenset()
-    duplicates: list = field(default_factory=list)
-    events: list = field(default_factory=list)
-    end: dict | None = None
+    indices: frozenset[int] = frozenset()
+    duplicates: list[int] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    end: dict[str, Any] | None = None
     ended: bool = False
-    damaged: list = field(default_factory=list)
+    damaged: list[DamagedRegion] = field(default_factory=list)
     torn_bytes: int = 0
     good_end: int = 0
     unknown_records: int = 0
-    problems: list = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
     finished: bool = False
     torn_sidecar: str | None = None
 
@@ -186,19 +201,19 @@ class CaptureSummary:
         return max(self.indices) + 1 if self.indices else 0
 
     @property
-    def missing(self) -> list:
+    def missing(self) -> list[int]:
         """Planned indices (``0 … plan.n_profiles − 1``) that are absent, ascending; without a
         header, the absent indices below `next_index`."""
         n = self.header.plan.n_profiles if self.header is not None else self.next_index
         return sorted(set(range(n)) - self.indices)
 
     @property
-    def gaps(self) -> list:
+    def gaps(self) -> list[int]:
         """Absent indices below `next_index` (holes in what was captured), ascending."""
         return sorted(set(range(self.next_index)) - self.indices)
 
     @property
-    def beyond_plan(self) -> list:
+    def beyond_plan(self) -> list[int]:
         """Indices present at or beyond the planned count."""
         if self.header is None:
             return []
@@ -214,9 +229,9 @@ class CaptureSummary:
         """Ended by an end record that says complete, and no planned profile missing."""
         return bool(self.ended and self.end and self.end.get("complete")) and not self.missing
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """A JSON-able report (indices as counts and ranges, not listed one by one)."""
-        return to_plain({
+        doc: dict[str, Any] = to_plain({
             "path": self.path, "file_bytes": self.file_bytes, "format_version": self.format_version,
             "header": self.header.to_dict() if self.header is not None else None,
             "n_profiles": self.n_profiles, "n_planned": self.header.plan.n_profiles if self.header else None,
@@ -226,6 +241,7 @@ class CaptureSummary:
             "torn_bytes": self.torn_bytes, "good_end": self.good_end, "unknown_records": self.unknown_records,
             "problems": list(self.problems), "torn_sidecar": self.torn_sidecar,
         })
+        return doc
 
     def describe(self) -> str:
         """One line per fact, for people."""
@@ -243,9 +259,9 @@ class CaptureSummary:
         return "\n".join(lines)
 
 
-def _ranges(idx) -> list:
+def _ranges(idx: Iterable[int]) -> list[list[int]]:
     """[[first, last], …] runs of consecutive integers."""
-    out = []
+    out: list[list[int]] = []
     for i in idx:
         if out and i == out[-1][1] + 1:
             out[-1][1] = i
@@ -254,12 +270,13 @@ def _ranges(idx) -> list:
     return out
 
 
-def _walk(f, size: int, summary: CaptureSummary, *, decode: bool, warn: bool):
+def _walk(f: BinaryIO, size: int, summary: CaptureSummary, *, decode: bool,
+          warn: bool) -> Iterator[ProfileRecord | int]:
     """Read a capture, filling ``summary``; yield ProfileRecords (``decode``) or indices."""
     path = summary.path
     summary.file_bytes = size
 
-    def damaged(off, n, reason):
+    def damaged(off: int, n: int, reason: str) -> None:
         summary.damaged.append(DamagedRegion(off, n, reason))
         msg = f"{path}: {n} damaged bytes at offset {off} ({reason}) skipped; reading resumes after them"
         summary.problems.append(msg)
@@ -288,15 +305,16 @@ def _walk(f, size: int, summary: CaptureSummary, *, decode: bool, warn: bool):
                                     "use a newer ulscal")
     summary.format_version = version
     summary.good_end = _PREAMBLE.size
-    seen: set = set()
+    seen: set[Any] = set()
     first = True
     try:
         for kind, off, info in _records(_Source(f, size), _PREAMBLE.size):
             if kind == "damaged":
-                damaged(off, info[0], info[1])
+                damaged(off, *cast("tuple[int, str]", info))
                 first = False
                 continue
             if kind == "torn":
+                info = cast("tuple[int, str]", info)
                 summary.torn_bytes = info[0]
                 msg = (f"{path}: torn tail of {info[0]} bytes at offset {off} ({info[1]}) after the last complete "
                        "record, not read")
@@ -304,7 +322,7 @@ def _walk(f, size: int, summary: CaptureSummary, *, decode: bool, warn: bool):
                 if warn:
                     warnings.warn(msg, CaptureDamageWarning, stacklevel=3)
                 break
-            rtype, payload, end = info
+            rtype, payload, end = cast("_Record", info)  # kind "record"
             summary.good_end = end
             summary.ended = rtype == REC_END
             was_first, first = first, False
@@ -326,8 +344,11 @@ def _walk(f, size: int, summary: CaptureSummary, *, decode: bool, warn: bool):
                     try:
                         h2 = CaptureHeader.from_dict(json.loads(payload.decode("ascii")))
                         h1 = summary.header
-                        other = (f" (the first of {h1.serial_number}, calibration {h1.calibration_checksum[:12]}…; "
-                                 f"the second of {h2.serial_number}, calibration {h2.calibration_checksum[:12]}…)"
+                        # a null checksum (allowed) raises TypeError here, not caught: a known bug, kept as is
+                        other = (f" (the first of {h1.serial_number}, calibration "
+                                 f"{h1.calibration_checksum[:12]}…; "  # type: ignore[index]
+                                 f"the second of {h2.serial_number}, calibration "
+                                 f"{h2.calibration_checksum[:12]}…)"  # type: ignore[index]
                                  if h1 is not None else "")
                     except (UnicodeDecodeError, json.JSONDecodeError, RawCaptureFormatError):
                         pass
@@ -384,38 +405,38 @@ class ProfileStream:
     Usable as a context manager (closes the file if the iteration is abandoned).
     """
 
-    def __init__(self, path, chunk_profiles: int | None = None):
+    def __init__(self, path: StrPath, chunk_profiles: int | None = None) -> None:
         if chunk_profiles is not None and (isinstance(chunk_profiles, bool) or not isinstance(chunk_profiles, int)
                                            or chunk_profiles < 1):
             raise ValueError(f"chunk_profiles must be None or an integer ≥ 1; got {chunk_profiles!r}")
         self.path = Path(path)
         self.chunk_profiles = chunk_profiles
         self.summary = CaptureSummary(str(self.path))
-        self._gen = None
+        self._gen: Generator[_StreamItem, None, None] | None = None
 
     @property
     def header(self) -> CaptureHeader | None:
         return self.summary.header
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[_StreamItem]:
         if self._gen is not None:
             raise RawCaptureError(f"{self.path}: a ProfileStream can be iterated once; call iter_profiles again")
         self._gen = self._generate()
         return self._gen
 
-    def _generate(self):
+    def _generate(self) -> Generator[_StreamItem, None, None]:
         try:
             f = open(self.path, "rb")
         except FileNotFoundError:
             raise RawCaptureError(f"{self.path}: no such capture file") from None
         with f:
             size = os.fstat(f.fileno()).st_size
-            walk = _walk(f, size, self.summary, decode=True, warn=True)
+            walk = cast("Iterator[ProfileRecord]", _walk(f, size, self.summary, decode=True, warn=True))  # decoded
             n = self.chunk_profiles
             if n is None:
                 yield from walk
                 return
-            chunk = []
+            chunk: list[ProfileRecord] = []
             for rec in walk:
                 chunk.append(rec)
                 if len(chunk) == n:
@@ -428,15 +449,15 @@ class ProfileStream:
         if self._gen is not None:
             self._gen.close()
 
-    def __enter__(self):
+    def __enter__(self) -> ProfileStream:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> Literal[False]:
         self.close()
         return False
 
 
-def iter_profiles(path, *, chunk_profiles: int | None = None) -> ProfileStream:
+def iter_profiles(path: StrPath, *, chunk_profiles: int | None = None) -> ProfileStream:
     """Stream the profiles of a capture with flat memory.
 
     Parameters
@@ -460,7 +481,7 @@ def iter_profiles(path, *, chunk_profiles: int | None = None) -> ProfileStream:
     return ProfileStream(path, chunk_profiles)
 
 
-def summarize(path) -> CaptureSummary:
+def summarize(path: StrPath) -> CaptureSummary:
     """Scan a capture without decoding the profile arrays (every CRC is still checked).
 
     Returns
@@ -481,7 +502,7 @@ def summarize(path) -> CaptureSummary:
     return s
 
 
-def read_header(path) -> CaptureHeader:
+def read_header(path: StrPath) -> CaptureHeader:
     """The header of a capture (reads only the beginning of the file).
 
     Raises
@@ -509,8 +530,8 @@ def read_header(path) -> CaptureHeader:
         if zlib.crc32(pre[:12]) == crc and version != FORMAT_VERSION:
             raise RawCaptureFormatError(f"{p}: format version {version}; this ulscal reads version {FORMAT_VERSION}")
         status, rec = _probe(_Source(f, size, block=64 << 10), _PREAMBLE.size)
-        if status != "ok" or rec[0] != REC_HEADER:
-            why = status if status != "ok" else f"the first record is a {_RECORD_NAMES.get(rec[0], 'unknown')} record"
+        if rec is None or rec[0] != REC_HEADER:  # rec is None: status is not "ok"
+            why = status if rec is None else f"the first record is a {_RECORD_NAMES.get(rec[0], 'unknown')} record"
             raise RawCaptureFormatError(f"{p}: no intact header record at offset {_PREAMBLE.size} ({why}); the "
                                         "capture is damaged or was interrupted while being created")
         try:
@@ -521,7 +542,7 @@ def read_header(path) -> CaptureHeader:
             raise RawCaptureFormatError(f"{p}: {e}") from None
 
 
-def is_capture_file(path) -> bool:
+def is_capture_file(path: StrPath) -> bool:
     """True if ``path`` is a file starting with the ``.ulsraw`` magic."""
     try:
         with open(path, "rb") as f:
