@@ -20,10 +20,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ulscal.geometry._checks import as_vectors
+
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
-
-from ulscal.geometry._checks import as_vectors
 
 __all__ = [
     "wrap_angle",

@@ -73,18 +73,10 @@ make the frame the world; a static vehicle keeps the sonar frame for every revol
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from collections.abc import Iterable
-
-    from numpy.typing import ArrayLike
-    from ulscal.msis.poses import Poses
-
-
 import functools
 import math
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -96,6 +88,13 @@ from ulscal.msis.beams import Beams, MsisError, split_revolutions
 from ulscal.msis.image import beam_poses_in_frame
 from ulscal.msis.segment import (DespikeParams, Despiked, Returns, SegmentParams, despike_returns, segment,
                                  segment_params)
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    from numpy.typing import ArrayLike
+    from ulscal.msis.poses import Poses
+
 
 __all__ = ["CornerError", "PointNoise", "ScanPoints", "scan_points", "CornerParams", "CORNER_PRESETS",
            "corner_params", "CornerSet", "detect_corners", "PipelineParams", "PIPELINE_PRESETS",

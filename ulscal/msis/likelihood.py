@@ -55,7 +55,17 @@ history). A range scan's points ``p_frame_m`` are in its own frame ``x_world_fra
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from ulscal.geometry.se2 import oplus
+from ulscal.msis.beams import Beams, MsisError, split_revolutions
+from ulscal.msis.image import cartesian_image
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -65,17 +75,6 @@ if TYPE_CHECKING:
     from ulscal.msis.poses import Poses
     from ulscal.msis.segment import SegmentParams
 
-
-import math
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-
-import numpy as np
-from scipy.ndimage import gaussian_filter
-
-from ulscal.geometry.se2 import oplus
-from ulscal.msis.beams import Beams, MsisError, split_revolutions
-from ulscal.msis.image import cartesian_image
 
 __all__ = ["LikelihoodError", "FieldParams", "LikelihoodField", "normalised_beams", "acoustic_field",
            "RangeScan", "range_scan", "sog_field", "ndt_field", "Histories", "DEFAULT_LEVELS_M"]

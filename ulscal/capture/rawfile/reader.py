@@ -8,7 +8,20 @@ The format reference and the reader's guarantees are in the docstring of `ulscal
 
 from __future__ import annotations
 
+import json
+import os
+import struct
+import warnings
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Literal, cast
+
+from ulscal.capture.errors import CaptureDamageWarning, RawCaptureError, RawCaptureFormatError
+from ulscal.capture.rawfile.codec import (_FRAME, _FRAME_OVERHEAD, _MAX_PAYLOAD, _RECORD_NAMES, REC_END, REC_EVENT,
+                                          REC_HEADER, REC_PROFILE, SYNC, _decode_profile, _Undecodable)
+from ulscal.capture.rawfile.header import _CRC, _PREAMBLE, FORMAT_VERSION, MAGIC, CaptureHeader, _preamble
+from ulscal.io.files import to_plain
 
 if TYPE_CHECKING:
     from collections.abc import Generator, Iterable, Iterator
@@ -22,20 +35,6 @@ if TYPE_CHECKING:
     #: What `ProfileStream` yields: a `ProfileRecord`, or a list of them (``chunk_profiles``).
     _StreamItem = ProfileRecord | list[ProfileRecord]
 
-
-import json
-import os
-import struct
-import warnings
-import zlib
-from dataclasses import dataclass, field
-from pathlib import Path
-
-from ulscal.capture.errors import CaptureDamageWarning, RawCaptureError, RawCaptureFormatError
-from ulscal.capture.rawfile.codec import (_FRAME, _FRAME_OVERHEAD, _MAX_PAYLOAD, _RECORD_NAMES, REC_END, REC_EVENT,
-                                          REC_HEADER, REC_PROFILE, SYNC, _decode_profile, _Undecodable)
-from ulscal.capture.rawfile.header import _CRC, _PREAMBLE, FORMAT_VERSION, MAGIC, CaptureHeader, _preamble
-from ulscal.io.files import to_plain
 
 __all__ = ["DamagedRegion", "CaptureSummary", "ProfileStream", "read_header", "iter_profiles", "summarize",
            "is_capture_file"]
