@@ -66,9 +66,17 @@ def test_failing_thresholds_give_exit_code_1(station, tmp_path):
     thr = tmp_path / "thr.json"
     thr.write_text(json.dumps({"rms_px_max": 0.001}))
     rc = main(["calibrate", "station", "--images", str(station), "--out", str(tmp_path / "cal.json"),
-               "--thresholds", str(thr), "--no-progress"])
+               "--thresholds", str(thr), "--no-progress", "--db", str(tmp_path / "records.sqlite"), "--note", "tight"])
     assert rc == 1
-    assert read_calibration(tmp_path / "cal.json").to_dict()["provenance"]["verdict"] == "FAIL"
+    cal = read_calibration(tmp_path / "cal.json")
+    assert cal.to_dict()["provenance"]["verdict"] == "FAIL"
+    # a calibration file written: a record of it, with its checksum, verdict, note and figures
+    from ulscal.calib.records import history
+
+    (rec,) = history(tmp_path / "records.sqlite", cal.serial_number)
+    assert (rec.checksum, rec.verdict, rec.note) == (cal.checksum, "FAIL", "tight")
+    assert rec.figures["fx_px"] == cal.camera.fx_px and rec.calibration_path == str((tmp_path / "cal.json").absolute())
+    assert rec.figures["laser_plane_source"] == "laser_plane" and rec.alert.previous_id is None
 
 
 def test_no_laser_in_laser_on_image_is_refused_without_a_file(station, tmp_path):

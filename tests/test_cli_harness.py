@@ -550,7 +550,7 @@ def path_kinds(a, t: PathArg, base_value: str, inputs: list) -> dict:
 def kinds_of(a, base: dict, inputs: list) -> dict:
     """Every kind of bad value of argument ``a`` → `Kind`."""
     t = a.type
-    names = tuple(a.option_strings)
+    names = tuple(a.option_strings) or tuple(x for x in (a.metavar, a.dest) if x)    # a positional: its name
     if isinstance(t, PathArg):
         toks = base.get(a.dest) or [""]
         base_value = toks[-1].partition("=")[2] or toks[-1]

@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ulscal.cli.station_cmd import add_station_parser
 
     add_station_parser(add_calibrate_parser(sub))
+    from ulscal.cli.records_cmd import add_station_records_parser
+
+    add_station_records_parser(sub)
     add_convert_parser(sub)
     add_sim_parser(sub)
     from ulscal.cli.report_cmd import add_report_parser

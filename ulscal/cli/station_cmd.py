@@ -20,6 +20,12 @@ Run the factory calibration station on a station folder:
 
 With --sim the folder is first rendered on the virtual scanner of --device. Writes the
 calibration file (only when every step ran), prints the verdict, writes the report with --report.
+Every run that writes a calibration file adds a record to the station's records (--db FILE, else
+$ULSCAL_STATION_DB, else $XDG_DATA_HOME/ulscal/station_records.sqlite, i.e.
+~/.local/share/ulscal/station_records.sqlite; `ulscal station history SERIAL` lists them) with the
+--note, and compares it with the serial's previous record: a re-calibration alert is printed when
+the scanner's points move by more than --alert-mm (largest displacement at 0.5, 1 and 2 m; the
+alert does not change the exit code).
 An --out or --report that would overwrite an input (station.json, the images under boards/, rig/,
 head/, or the --device, --rig or --thresholds file) is refused before anything is done.
 Exit code: 0 pass, 1 fail (a check out of its limit), 2 bad input."""
@@ -28,6 +34,7 @@ Exit code: 0 pass, 1 fail (a check out of its limit), 2 bad input."""
 def add_station_parser(stages) -> None:
     import argparse
 
+    from ulscal.calib.records import DEFAULT_ALERT_MM
     from ulscal.cli.validate import SEED, Number, PathArg, Text
 
     s = stages.add_parser("station", help="the whole factory station: intrinsics, T_head_cam, laser plane, head axis",
@@ -54,6 +61,14 @@ def add_station_parser(stages) -> None:
                    help="file of pass/fail limits overriding the defaults "
                    "(keys: rms_px_max, holdout_rms_px_max, coverage_min, focal_sigma_rel_max, rig_pose_rms_px_max, "
                    "plane_rms_m_max, plane_normal_sigma_deg_max, plane_offset_sigma_m_max, head_rms_m_max, backlash_arcmin_max)")
+    s.add_argument("--db", metavar="FILE", type=PathArg("out-file"),
+                   help="station records file to add the calibration to (created if missing; default: "
+                        "$ULSCAL_STATION_DB or $XDG_DATA_HOME/ulscal/station_records.sqlite)")
+    s.add_argument("--note", metavar="TEXT", type=Text("an operator note"),
+                   help="operator note kept with the record (e.g. 'after port replacement')")
+    s.add_argument("--alert-mm", type=Number(float, 0.0), default=DEFAULT_ALERT_MM, metavar="MM",
+                   help="re-calibration alert when the points move by more than MM against the serial's previous "
+                        "record, ≥ 0 mm (default: %(default)s)")
     s.add_argument("--json", action="store_true", help="print the verdict and figures as JSON on stdout")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=run_station_cmd)
@@ -62,6 +77,8 @@ def add_station_parser(stages) -> None:
 def run_station_cmd(args) -> int:
     from pathlib import Path
 
+    from ulscal.calib.calfile import read_calibration
+    from ulscal.calib.records import add_record, check_records_db, default_db_path
     from ulscal.calib.station import rig_slides_m, run_station
     from ulscal.cli.validate import BadArgumentError, read_json_object, removing_new_folder_on_failure
     from ulscal.errors import UlscalError
@@ -72,9 +89,11 @@ def run_station_cmd(args) -> int:
     t0 = time.perf_counter()
     out = Path(args.out)
     images = Path(args.images) if args.images else out.parent / "station_images"
+    db = Path(args.db) if args.db else default_db_path()
     try:
-        _refuse_overwriting_inputs(args, out, images)
+        _refuse_overwriting_inputs(args, out, images, db)
         thresholds = _thresholds(args.thresholds)
+        check_records_db(db)                             # a file that is not station records: refused now
         if args.rig_stops is not None and not args.sim:
             raise BadArgumentError("--rig-stops sets the stops of the simulated station: give it with --sim")
         if not args.sim:
@@ -97,21 +116,46 @@ def run_station_cmd(args) -> int:
     except (UlscalError, OSError) as e:
         print(f"ulscal calibrate station: error: {e}", file=sys.stderr)
         return 2
+    try:
+        rec = add_record(db, read_calibration(out), note=args.note, calibration_path=out, alert_mm=args.alert_mm)
+    except (UlscalError, OSError) as e:
+        print(f"ulscal calibrate station: error: the calibration {out} was written but not recorded: "
+              f"{' '.join(str(e).split())}", file=sys.stderr)
+        return 2
     elapsed = time.perf_counter() - t0
     verdict = "PASS" if res.passed else "FAIL"
     if args.json:
         print(json.dumps({"verdict": verdict, "checks": res.checks, "seconds": elapsed, "calibration": str(out),
                           "report": str(res.report_dir) if res.report_dir else None,
-                          "laser_plane": res.figures.get("laser_plane"), "head": res.figures.get("head")},
+                          "laser_plane": res.figures.get("laser_plane"), "head": res.figures.get("head"),
+                          "record": {"db": str(db), **rec.to_dict()}},
                          indent=1, default=str))
     else:
         w = max(len(c["check"]) for c in res.checks)
         for c in res.checks:
             op = "≤" if c["kind"] == "max" else "≥"
             print(f"  {c['check']:<{w}}  {c['value']:.4g} {c['unit']:<6} {op} {c['limit']:.4g}  {'pass' if c['pass'] else 'FAIL'}")
+        print(_record_line(rec, db))
         print(f"verdict: {verdict} — calibration {out}" + (f", report {res.report_dir}/report.html" if res.report_dir else "")
               + f" ({elapsed:.0f} s)")
     return 0 if res.passed else 1
+
+
+def _record_line(rec, db) -> str:
+    """What `calibrate station` says of its record: where, and the comparison with the previous one."""
+    a = rec.alert
+    where = f"record {rec.record_id} of {rec.serial_number} in {db}"
+    if a.previous_id is None:
+        return f"recorded: {where} (the serial's first record: nothing to compare)"
+    if a.max_mm is None:
+        return f"recorded: {where} (not compared with record {a.previous_id})"
+    ranges = ", ".join(f"{r['max_mm']:.2f} mm at {r['range_m']:g} m" for r in a.ranges)
+    if a.fired:
+        return (f"RE-CALIBRATION ALERT: the points move by up to {a.max_mm:.2f} mm against the previous calibration "
+                f"of {rec.serial_number} (record {a.previous_id}; {ranges}), more than --alert-mm {a.threshold_mm:g}: "
+                f"check the scanner (port, mounting, a knock) before it is used; {where}")
+    return (f"recorded: {where}; the points move by up to {a.max_mm:.2f} mm against record {a.previous_id} "
+            f"({ranges}; alert above {a.threshold_mm:g} mm)")
 
 
 def _thresholds(path):
@@ -131,8 +175,9 @@ def _thresholds(path):
     return Thresholds.from_dict(doc)
 
 
-def _refuse_overwriting_inputs(args, out, images) -> None:
-    """Neither --out nor the --report files may be a file that the station reads (its
+def _refuse_overwriting_inputs(args, out, images, db) -> None:
+    """Neither --out nor the --report files (nor the records file ``db``, which must not be --out
+    either) may be a file that the station reads (its
     station.json — with --sim, the one about to be rendered —, the files under boards/, rig/
     and head/) or one of the
     --device / --rig / --thresholds files (`ulscal.io.files.OverwritesInputError`, checked
@@ -155,3 +200,5 @@ def _refuse_overwriting_inputs(args, out, images) -> None:
         outputs.append((f"--report {args.report}", args.report, station_report_files()))
     refuse_overwriting_inputs(outputs, inputs, hint="write the calibration and the report outside the station "
                                                     "folder, or under names that are not inputs")
+    refuse_overwriting_inputs([(f"--db {db}", db)], [*inputs, (f"--out {out}", out)],
+                              hint="keep the station records in a file of their own")
