@@ -16,7 +16,8 @@ scale were chosen on seeds 100–101, not used here).
    ICP point-to-line also matched both ways (j onto i and i onto j, fused: `fuse_both_ways`); NEES
    of the acoustic covariance (reported, the raw Hessian, the cluster sandwich, both ways).
 2. ``basin``: success (within 0.25 m and 2° of the truth) from priors off by 0.25 m/2.5° …
-   1 m/10° (random directions), 50 gap-1 pairs, each method; the acoustic field also without the
+   2.5 m/25° (random directions; the field methods' search window is ±2.5 m/±25° when the prior
+   says less), 50 gap-1 pairs, each method; the acoustic field also without the
    coarse-to-fine search (local optimisation only); and the rate of the *same answer* as from the
    dead-reckoning prior (within 5 cm and 0.5°: the basin alone, whatever the accuracy).
 3. ``mission``: every pair of gaps 1, 2, 4 of each mission (125) chained in the pose graph with
@@ -99,6 +100,28 @@ def summary(rows) -> dict:
             "run_time_s": {"mean": float(np.mean(a[:, 2])), "median": float(np.median(a[:, 2]))}}
 
 
+def paired(table, who: str) -> dict:
+    """``who`` against every other method on the same pairs: the median of the per-pair difference
+    of the errors (negative: ``who`` is better), the fraction of pairs where ``who`` is better, and
+    the two-sided p-value of Wilcoxon's signed-rank test (the pairs are the same, so the errors are
+    compared pair by pair, not as two samples)."""
+    from scipy.stats import wilcoxon
+
+    a = np.asarray(table[who], dtype=np.float64)
+    out = {}
+    for m, rows in table.items():
+        if m in (who, "dead_reckoning"):
+            continue
+        b = np.asarray(rows, dtype=np.float64)
+        doc = {}
+        for col, name in ((0, "translation_m"), (1, "rotation_deg")):
+            d = a[:, col] - b[:, col]
+            doc[name] = {"median_difference": float(np.median(d)), "fraction_better": float(np.mean(d < 0)),
+                         "wilcoxon_p": float(wilcoxon(a[:, col], b[:, col]).pvalue)}
+        out[m] = doc
+    return out
+
+
 def nees_summary(v) -> dict:
     v = np.asarray(v, dtype=np.float64)
     return {"mean": float(v.mean()), "median": float(np.median(v)), "fraction_within_chi2_95": float(np.mean(v < CHI2_3_95)),
@@ -139,14 +162,14 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
             i, j = pairs[k]
             xt = truth(x_true, i, j)
             for method in METHODS:
-                m = chain[method][k] if method in chain else match_pair(h, i, j, method=method)
+                m = chain[method][k] if method in chain else match_pair(h, i, j, method=method, both_ways=False)
                 e = err(m.x_ij, xt)
                 table[method].append((math.hypot(e[0], e[1]), abs(math.degrees(e[2])), m.run_time_s))
                 if method == "acoustic":
                     nees["reported"].append(float(e @ np.linalg.solve(m.cov, e)))
                     s = MatchParams().covariance_scale
                     nees["hessian_unscaled"].append(float(e @ np.linalg.solve(m.cov / s, e)))
-                    ms = match_pair(h, i, j, params=MatchParams(covariance="sandwich", covariance_scale=1.0))
+                    ms = match_pair(h, i, j, params=MatchParams(covariance="sandwich", covariance_scale=1.0), both_ways=False)
                     es = err(ms.x_ij, xt)
                     nees["sandwich"].append(float(es @ np.linalg.solve(ms.cov, es)))
             for b in BOTH_WAYS:
@@ -203,6 +226,7 @@ def run_missions(seeds, n_pairs_per_seed: int, n_basin_per_seed: int, levels):
             f" → {res['acoustic']['ate_rms_raw_m']:.3f} m, aligned {res['dead_reckoning']['ate_rms_aligned_m']:.3f} → "
             f"{res['acoustic']['ate_rms_aligned_m']:.3f} m")
     pairs_doc = {m: summary(v) for m, v in table.items()}
+    pairs_doc["paired_acoustic_both_ways"] = paired(table, "acoustic_both_ways")
     pairs_doc["acoustic_nees"] = {k: nees_summary(v) for k, v in nees.items()}
     basin_doc = {"success": f"within {SUCCESS_M} m and {SUCCESS_DEG}° of the truth",
                  "initial_error": [{"translation_m": lv, "rotation_deg": 10.0 * lv} for lv in levels],
@@ -276,7 +300,7 @@ def run_real() -> dict:
 
     beams = open_recording(REAL)
     h = Histories(beams, static_track(beams.time_s[0], beams.time_s[-1]))
-    m = match_pair(h, 0, 1)
+    m = match_pair(h, 0, 1, both_ways=False)
     mb = match_pair(h, 0, 1, both_ways=True)
     sd = np.sqrt(np.diag(m.cov))
     return {"recording": REAL.name, "revolutions": len(h), "pair": [0, 1],
@@ -297,7 +321,7 @@ def main(argv=None) -> dict:
     if args.quick:
         seeds = seeds[:1]
     t0 = time.perf_counter()
-    levels = (0.25, 0.5, 0.75, 1.0)
+    levels = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5)
     pairs, basin, mission = run_missions(seeds, 12 if args.quick else 40, 4 if args.quick else 10, levels)
     out = {"benchmark": "msis_matching",
            "setting": {"scene": "harbour", "preset": "ictineu", "trajectory": "line (12, -8) heading 180°, 0.05 m/s, "

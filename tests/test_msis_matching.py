@@ -293,10 +293,10 @@ def test_real_miniking_second_turn_matches_the_first_within_20cm_and_1deg():
     beams = open_recording(real(FULL))
     h = Histories(beams, static_track(beams.time_s[0], beams.time_s[-1]))
     assert len(h) == 2
-    m = match_pair(h, 0, 1)
+    m = match_pair(h, 0, 1, both_ways=False)
     assert math.hypot(m.x_ij[0], m.x_ij[1]) < 0.2 and abs(math.degrees(m.x_ij[2])) < 1.0, m.x_ij
     assert not m.degenerate and m.fraction_on_field > 0.9
-    mb = match_pair(h, 0, 1, both_ways=True)
+    mb = match_pair(h, 0, 1)
     assert math.hypot(mb.x_ij[0], mb.x_ij[1]) < 0.2 and abs(math.degrees(mb.x_ij[2])) < 1.0, mb.x_ij
 
 
@@ -358,11 +358,12 @@ def test_cli_match_and_localize_on_the_real_scan(tmp_path):
     assert all((out / n).is_file() for n in ("matches.json", "trajectory_corrected.csv", "map.npz", pair["png"]))
     p = _cli("match", real(FULL), "--out", out)
     assert p.returncode == 2 and "--force" in p.stderr
-    p = _cli("match", real(FULL), "--out", tmp_path / "both", "--both-ways", "--no-png", "--json")
+    assert doc["both_ways"] is True and pair["method"] == "acoustic_both_ways"
+    p = _cli("match", real(FULL), "--out", tmp_path / "one", "--one-way", "--no-png", "--json")
     assert p.returncode == 0, p.stderr
-    both = json.loads(p.stdout)
-    assert both["both_ways"] is True and both["pairs"][0]["method"] == "acoustic_both_ways"
-    assert math.hypot(both["pairs"][0]["displacement"]["x"], both["pairs"][0]["displacement"]["y"]) < 0.2
+    one = json.loads(p.stdout)
+    assert one["both_ways"] is False and one["pairs"][0]["method"] == "acoustic"
+    assert math.hypot(one["pairs"][0]["displacement"]["x"], one["pairs"][0]["displacement"]["y"]) < 0.2
     q = _cli("localize", real(FULL), "--map", out / "map.npz", "--out", tmp_path / "l", "--particles", "3000", "--json")
     assert q.returncode == 0, q.stderr
     loc = json.loads(q.stdout)

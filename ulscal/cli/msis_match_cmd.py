@@ -43,9 +43,10 @@ def add_msis_match_parsers(ss) -> None:
                         "pairs i ≠ j as a list I:J,I:J (default: %(default)s)")
     m.add_argument("--method", default="acoustic", choices=["acoustic", "sog", "ndt", "icp_point", "icp_line"],
                    help="acoustic likelihood field (seed 001), or a baseline on the range scans (default: %(default)s)")
-    m.add_argument("--both-ways", action="store_true",
-                   help="also match each pair the other way (i onto j) and fuse the two displacements, weighted "
-                        "by their covariances: smaller errors, twice the matching time (docs/msis_matching.md)")
+    m.add_argument("--one-way", dest="both_ways", action="store_false",
+                   help="match each pair one way only (j onto i); by default each pair is also matched the other way "
+                        "(i onto j) and the two are fused, weighted by their covariances: smaller errors for twice "
+                        "the matching time (docs/msis_matching.md)")
     m.add_argument("--no-png", action="store_true", help="do not draw the score surfaces")
     _output_folder_args(m)
     m.set_defaults(func=run_match)

@@ -598,7 +598,9 @@ class Histories:
         check_covers(track, beams.time_s, "the recording")
         self._poses = None if track.static else track.poses()
         self._bases: dict[int, LikelihoodField] = {}
-        self._fields: dict[int, tuple[LikelihoodField, ...]] = {}
+        #: Field pyramids by revolution (the acoustic field) or by ``(method, revolution)`` (the
+        #: fields of `ulscal.msis.matching` inferred from a range scan).
+        self._fields: dict[int | tuple[str, int], tuple[LikelihoodField, ...]] = {}
         self._scans: dict[int, RangeScan] = {}
 
     def __len__(self) -> int:

@@ -12,7 +12,7 @@ log-likelihood of the scan on the field,
 ``f`` looked up bilinearly, ``ε`` the floor (`ulscal.msis.likelihood`): a point off the image
 costs ``log ε``. ``L`` is maximised from the dead-reckoning prior ``x̂⁰_ij``:
 
-1. **coarse grid** on the coarsest level (σ = 0.6 m) over ``x̂⁰ ± window`` (±1.5 m, ±15°, or
+1. **coarse grid** on the coarsest level (σ = 0.6 m) over ``x̂⁰ ± window`` (±2.5 m, ±25°, or
    3σ of the prior if that is wider; steps 0.3 m, 2°), keeping the ``n_candidates`` best;
 2. **finer grid** on the middle level (σ = 0.25 m) around each (±0.3 m, ±1.5°; steps 0.1 m,
    0.5°);
@@ -60,23 +60,25 @@ Uses
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from collections.abc import Iterable, Sequence
-    from numpy.typing import ArrayLike
-    from ulscal.msis.poses import Poses
-
-
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ulscal.geometry.se2 import ominus, ominus_jacobian, oplus, oplus_jacobians, wrap_angle
 from ulscal.msis.beams import MsisError
 from ulscal.msis.likelihood import Histories, LikelihoodField, RangeScan, ndt_field, sog_field
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+
+    from _typeshed import StrPath
+    from numpy.typing import ArrayLike
+
+    from ulscal.msis.poses import Poses
+
 
 __all__ = ["MatchError", "MatchParams", "Match", "score", "score_poses", "match_field", "icp", "match_pair",
            "fuse_both_ways", "BOTH_WAYS_COVARIANCE_SCALE", "score_surface", "METHODS", "multi_gap_pairs",
@@ -123,8 +125,8 @@ class MatchParams:
     """
 
     search: str = "grid"
-    window_m: float = 1.5
-    window_rad: float = math.radians(15.0)
+    window_m: float = 2.5
+    window_rad: float = math.radians(25.0)
     coarse_step_m: float = 0.3
     coarse_step_rad: float = math.radians(2.0)
     fine_half_m: float = 0.3
@@ -205,7 +207,7 @@ class Match:
 
 
 # ============================================================================= the score
-def _transform(x, p):
+def _transform(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Points ``x ⊕ p``: x (K, 3), p (M, 2) → (K, M, 2)."""
     c, s = np.cos(x[:, 2])[:, None], np.sin(x[:, 2])[:, None]
     qx = x[:, 0:1] + c * p[None, :, 0] - s * p[None, :, 1]
@@ -213,7 +215,7 @@ def _transform(x, p):
     return np.stack([qx, qy], -1)
 
 
-def score_poses(fld: LikelihoodField, p_m, x_poses, *, chunk: int = 2_000_000) -> np.ndarray:
+def score_poses(fld: LikelihoodField, p_m: ArrayLike, x_poses: ArrayLike, *, chunk: int = 2_000_000) -> np.ndarray:
     """``L`` (module doc) of the points ``p_m`` (M, 2) on ``fld`` for each pose of ``x_poses`` (K, 3) → (K,)."""
     p = np.asarray(p_m, dtype=np.float64).reshape(-1, 2)
     X = np.asarray(x_poses, dtype=np.float64).reshape(-1, 3)
@@ -227,12 +229,12 @@ def score_poses(fld: LikelihoodField, p_m, x_poses, *, chunk: int = 2_000_000) -
     return out
 
 
-def score(fld: LikelihoodField, p_m, x) -> float:
+def score(fld: LikelihoodField, p_m: ArrayLike, x: ArrayLike) -> float:
     """``L`` of the points ``p_m`` (M, 2) on ``fld`` at one displacement ``x`` (3,)."""
     return float(score_poses(fld, p_m, np.asarray(x, dtype=np.float64)[None])[0])
 
 
-def _score_grad(fld: LikelihoodField, p, x, per_point: bool = False):
+def _score_grad(fld: LikelihoodField, p: np.ndarray, x: np.ndarray, per_point: bool = False) -> tuple[Any, ...]:
     """``L``, ``∂L/∂x`` (3,) [and the per-point gradients (M, 3)] at one pose."""
     eps = fld.floor
     c, s = math.cos(x[2]), math.sin(x[2])
@@ -248,31 +250,31 @@ def _score_grad(fld: LikelihoodField, p, x, per_point: bool = False):
     return L, gk.sum(0)
 
 
-def _grid(x0, half_m, half_rad, step_m, step_rad):
+def _grid(x0: np.ndarray, half_m: float, half_rad: float, step_m: float, step_rad: float) -> np.ndarray:
     nx = int(math.floor(half_m / step_m + 1e-9))
     nt = int(math.floor(half_rad / step_rad + 1e-9))
     dx = step_m * np.arange(-nx, nx + 1)
     dt = step_rad * np.arange(-nt, nt + 1)
     G = np.stack(np.meshgrid(dx, dx, dt, indexing="ij"), -1).reshape(-1, 3)
-    out = G + np.asarray(x0)[None, :]
+    out: np.ndarray = G + np.asarray(x0)[None, :]
     out[:, 2] = wrap_angle(out[:, 2])
     return out
 
 
-def _top_distinct(X, S, n, min_sep_m, min_sep_rad):
+def _top_distinct(X: np.ndarray, S: np.ndarray, n: int, min_sep_m: float, min_sep_rad: float) -> np.ndarray:
     """The ``n`` best poses of ``X`` (scores ``S``) at least a step apart."""
     order = np.argsort(-S)
-    keep = []
+    keep: list[int] = []
     for k in order:
         if all(abs(X[k, 0] - X[m, 0]) > min_sep_m or abs(X[k, 1] - X[m, 1]) > min_sep_m
                or abs(wrap_angle(X[k, 2] - X[m, 2])) > min_sep_rad for m in keep):
-            keep.append(k)
+            keep.append(int(k))
         if len(keep) >= n:
             break
     return X[keep]
 
 
-def _hessian(fld, p, x, h):
+def _hessian(fld: LikelihoodField, p: np.ndarray, x: np.ndarray, h: np.ndarray) -> np.ndarray:
     """``∇²L`` (3×3) by central differences of the analytic gradient (steps ``h`` (3,))."""
     Hm = np.zeros((3, 3))
     for a in range(3):
@@ -284,8 +286,9 @@ def _hessian(fld, p, x, h):
     return 0.5 * (Hm + Hm.T)
 
 
-def match_field(pyramid, scan: RangeScan | np.ndarray, x_prior, *, prior_cov=None, params: MatchParams | None = None,
-                beam=None, clusters=None, i: int = -1, j: int = -1, method: str = "acoustic") -> Match:
+def match_field(pyramid: LikelihoodField | Sequence[LikelihoodField], scan: RangeScan | np.ndarray, x_prior: ArrayLike, *,
+                prior_cov: ArrayLike | None = None, params: MatchParams | None = None, beam: ArrayLike | None = None,
+                clusters: ArrayLike | None = None, i: int = -1, j: int = -1, method: str = "acoustic") -> Match:
     """Maximise ``L`` of a scan on a field pyramid from a prior (module doc).
 
     Parameters
@@ -354,7 +357,7 @@ def match_field(pyramid, scan: RangeScan | np.ndarray, x_prior, *, prior_cov=Non
 
     scale = np.array([1.0, 1.0, rho])
 
-    def fun(u):
+    def fun(u: np.ndarray) -> tuple[float, np.ndarray]:
         x = u / scale
         L, g = _score_grad(fine, p, x)
         return -L, -g / scale
@@ -403,7 +406,7 @@ def match_field(pyramid, scan: RangeScan | np.ndarray, x_prior, *, prior_cov=Non
 
 
 # ============================================================================= ICP
-def _procrustes_2d(a, b, w):
+def _procrustes_2d(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The pose x with ``b ≈ x ⊕ a`` (weighted least squares), a, b (M, 2)."""
     ws = w / w.sum()
     ma, mb = ws @ a, ws @ b
@@ -416,7 +419,7 @@ def _procrustes_2d(a, b, w):
     return np.array([t[0], t[1], th])
 
 
-def _normals(q, tree, k=5, max_spread_m=4.0):
+def _normals(q: np.ndarray, tree: Any, k: int = 5, max_spread_m: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (M, 2) of points q by PCA of their k nearest neighbours, and a validity mask."""
     d, idx = tree.query(q, k=min(k, q.shape[0]))
     nb = q[idx]                                           # (M, k, 2)
@@ -428,7 +431,7 @@ def _normals(q, tree, k=5, max_spread_m=4.0):
     return n, ok
 
 
-def icp(scan_i: RangeScan | np.ndarray, scan_j: RangeScan | np.ndarray, x_prior, *, mode: str = "point_to_line",
+def icp(scan_i: RangeScan | np.ndarray, scan_j: RangeScan | np.ndarray, x_prior: ArrayLike, *, mode: str = "point_to_line",
         max_distance_m: float = 2.0, min_distance_m: float = 0.5, robust_m: float = 0.2, max_iterations: int = 100,
         tol_m: float = 1e-5, i: int = -1, j: int = -1) -> Match:
     """ICP of ``S_j`` onto ``S_i`` from a prior (module doc): the pose ``x_ij`` with ``S_i ≈ x_ij ⊕ S_j``.
@@ -508,14 +511,15 @@ def icp(scan_i: RangeScan | np.ndarray, scan_j: RangeScan | np.ndarray, x_prior,
                  run_time_s=time.perf_counter() - t0)
 
 
-def oplus_point_batch(x, p):
+def oplus_point_batch(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``x ⊕ p`` for one pose (3,) and points (M, 2)."""
     c, s = math.cos(x[2]), math.sin(x[2])
     return np.stack([x[0] + c * p[:, 0] - s * p[:, 1], x[1] + s * p[:, 0] + c * p[:, 1]], -1)
 
 
 # ============================================================================= pairs of a mission
-def _range_pyramid(kind: str, scan: RangeScan, levels_m, resolution_m: float, floor: float):
+def _range_pyramid(kind: str, scan: RangeScan, levels_m: Sequence[float], resolution_m: float,
+                   floor: float) -> tuple[LikelihoodField, ...]:
     base = (sog_field(scan, sigma_m=levels_m[-1], resolution_m=resolution_m, floor=floor) if kind == "sog"
             else ndt_field(scan, resolution_m=resolution_m, floor=floor))
     if kind == "sog":   # the base is already the SoG of the finest σ; coarser levels blur it further
@@ -572,22 +576,23 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
 
 def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", params: MatchParams | None = None,
                x_prior: ArrayLike | None = None, prior_cov: ArrayLike | None = None,
-               both_ways: bool = False) -> Match:
+               both_ways: bool = True) -> Match:
     """Match revolution j onto revolution i of a mission with one of `METHODS` (module doc).
 
     ``x_prior`` (default: the dead-reckoning prior `Histories.prior`) starts the search;
     ``prior_cov`` widens its window (default: the dead reckoning's, for the field methods).
-    ``both_ways``: also match i onto j (from the inverse prior, with its covariance carried
-    through the inversion) and fuse the two (`fuse_both_ways`).
+    ``both_ways`` (the default): also match i onto j (from the inverse prior, with its covariance
+    carried through the inversion) and fuse the two (`fuse_both_ways`); False: j onto i only.
     """
     if both_ways:
-        a = match_pair(hist, i, j, method=method, params=params, x_prior=x_prior, prior_cov=prior_cov)
+        a = match_pair(hist, i, j, method=method, params=params, x_prior=x_prior, prior_cov=prior_cov,
+                       both_ways=False)
         xp = hist.prior(i, j)[0] if x_prior is None else np.asarray(x_prior, dtype=np.float64)
         cp = None
         if prior_cov is not None:
             Jp = ominus_jacobian(xp)
             cp = Jp @ np.asarray(prior_cov, dtype=np.float64) @ Jp.T
-        b = match_pair(hist, j, i, method=method, params=params, x_prior=ominus(xp), prior_cov=cp)
+        b = match_pair(hist, j, i, method=method, params=params, x_prior=ominus(xp), prior_cov=cp, both_ways=False)
         return fuse_both_ways(a, b)
     if i == j:
         raise MatchError(f"a revolution is not matched against itself (i = j = {i})")
@@ -614,7 +619,8 @@ def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", par
     return match_field(pyr, sj, x0, prior_cov=c0, params=params, i=i, j=j, method=method)
 
 
-def score_surface(pyramid, scan: RangeScan | np.ndarray, x_best, *, half_m: float = 1.0, step_m: float = 0.05,
+def score_surface(pyramid: LikelihoodField | Sequence[LikelihoodField], scan: RangeScan | np.ndarray, x_best: ArrayLike,
+                  *, half_m: float = 1.0, step_m: float = 0.05,
                   half_rad: float = math.radians(10.0), step_rad: float = math.radians(0.25)) -> dict[str, Any]:
     """``L`` on the finest level about ``x_best``: over (x, y) at its θ, and over θ at its (x, y).
 
@@ -636,7 +642,7 @@ def score_surface(pyramid, scan: RangeScan | np.ndarray, x_best, *, half_m: floa
     return {"dx_m": d, "dy_m": d, "score_xy": sxy, "dtheta_rad": dt, "score_theta": st}
 
 
-def save_match_png(path, match: Match, surface: dict[str, Any], *, truth=None) -> None:
+def save_match_png(path: StrPath, match: Match, surface: dict[str, Any], *, truth: ArrayLike | None = None) -> None:
     """A PNG of a match's score surface: L over (x, y) at the best θ and over θ, the prior marked."""
     import matplotlib
 
@@ -650,7 +656,8 @@ def save_match_png(path, match: Match, surface: dict[str, Any], *, truth=None) -
     a1.plot([x[1]], [x[0]], "r+", ms=12, label="match")
     a1.plot([match.x_prior[1]], [match.x_prior[0]], "wx", ms=8, label="prior")
     if truth is not None:
-        a1.plot([truth[1]], [truth[0]], "o", mfc="none", mec="orange", label="truth")
+        t = np.asarray(truth, dtype=np.float64)
+        a1.plot([t[1]], [t[0]], "o", mfc="none", mec="orange", label="truth")
     a1.set_xlabel("y (m)")
     a1.set_ylabel("x (m)")
     a1.legend(loc="upper right", fontsize=8)
@@ -669,19 +676,20 @@ def save_match_png(path, match: Match, surface: dict[str, Any], *, truth=None) -
     plt.close(fig)
 
 
-def multi_gap_pairs(n: int, gaps=(1, 2, 4)) -> list[tuple[int, int]]:
+def multi_gap_pairs(n: int, gaps: Iterable[int] = (1, 2, 4)) -> list[tuple[int, int]]:
     """Pairs ``(j − g, j)`` for every revolution j and gap g: the chaining set of a mission
     (`correct_trajectory`; gaps of 8 and more were worse than the dead reckoning's prior on the
     tuning missions: 10–20 cm and 1–2° median, NEES 10–20)."""
     return [(j - g, j) for j in range(n) for g in gaps if j - g >= 0]
 
 
-def save_localization_png(path, fmap: LikelihoodField, res: "MclResult", *, truth=None) -> None:
+def save_localization_png(path: StrPath, fmap: LikelihoodField, res: MclResult, *, truth: ArrayLike | None = None) -> None:
     """A PNG of the map with the MCL estimates (and their spreads) over the revolutions."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
     fig, ax = plt.subplots(figsize=(7, 7))
     ax.imshow(fmap.f, extent=fmap.extent_m, cmap="gray_r", vmax=1.0)
@@ -690,9 +698,10 @@ def save_localization_png(path, fmap: LikelihoodField, res: "MclResult", *, trut
         x = oplus(ominus(fmap.x_world_frame), x)
     ax.plot(x[:, 1], x[:, 0], "r.-", label="MCL estimate")
     for k in np.flatnonzero(res.converged):
-        ax.add_patch(plt.Circle((x[k, 1], x[k, 0]), max(res.spread[k, :2].max(), 0.05), color="r", fill=False, lw=0.6))
+        ax.add_patch(Circle((x[k, 1], x[k, 0]), max(res.spread[k, :2].max(), 0.05), color="r", fill=False, lw=0.6))
     if truth is not None:
-        ax.plot(truth[:, 1], truth[:, 0], "g.-", label="truth")
+        t = np.asarray(truth, dtype=np.float64)
+        ax.plot(t[:, 1], t[:, 0], "g.-", label="truth")
     ax.set_xlabel("y (m)")
     ax.set_ylabel("x (m)")
     ax.legend(loc="upper right", fontsize=8)
@@ -718,8 +727,10 @@ class PoseGraph:
     headings: list[Any] = field(default_factory=list)
     bias_rad: float = 0.0
     bias_sigma_rad: float | None = None
+    #: Matches kept by the χ² gate (`correct_trajectory`).
+    n_matches_kept: int = 0
 
-    def add(self, a: int, b: int, z_ab, cov_ab, kind: str = "match") -> None:
+    def add(self, a: int, b: int, z_ab: ArrayLike, cov_ab: ArrayLike, kind: str = "match") -> None:
         """A relative-pose factor (``cov_ab`` (3, 3); made positive definite if it is not)."""
         c = 0.5 * (np.asarray(cov_ab, dtype=np.float64) + np.asarray(cov_ab, dtype=np.float64).T)
         ev = np.linalg.eigvalsh(c)
@@ -733,7 +744,7 @@ class PoseGraph:
         """An absolute heading factor on node k (a compass reading with the shared bias)."""
         self.headings.append((int(k), float(z_rad), 1.0 / float(sigma_rad) ** 2))
 
-    def _system(self, x, bias):
+    def _system(self, x: np.ndarray, bias: float) -> tuple[np.ndarray, np.ndarray, float]:
         n = x.shape[0]
         nv = 3 * n + 1
         H = np.zeros((nv, nv))
@@ -789,7 +800,7 @@ class PoseGraph:
         return self._system(self.x_world, self.bias_rad)[2]
 
 
-def wrap_angle_vec(r):
+def wrap_angle_vec(r: ArrayLike) -> np.ndarray:
     """Poses (..., 3) with their angle wrapped to (−π, π]."""
     r = np.array(r, dtype=np.float64)
     r[..., 2] = wrap_angle(r[..., 2])
@@ -800,7 +811,7 @@ def wrap_angle_vec(r):
 CHI2_3DOF_999 = 16.266236196238129
 
 
-def gate_match(m: Match, prior_cov, chi2: float = CHI2_3DOF_999) -> bool:
+def gate_match(m: Match, prior_cov: ArrayLike, chi2: float = CHI2_3DOF_999) -> bool:
     """A match agrees with its prior when ``(x − x⁰)ᵀ (Σ + Σ⁰)⁻¹ (x − x⁰) ≤ chi2`` (and is not degenerate)."""
     d = wrap_angle_vec(m.x_ij - m.x_prior)
     c = m.cov + np.asarray(prior_cov, dtype=np.float64)
@@ -881,7 +892,8 @@ def correct_trajectory(hist: Histories, matches: Iterable[Match], *, x_nodes: Ar
 
 
 # ============================================================================= maps and MCL
-def mosaic(fields, *, resolution_m: float | None = None, x_world_frames=None) -> LikelihoodField:
+def mosaic(fields: Sequence[LikelihoodField], *, resolution_m: float | None = None,
+           x_world_frames: ArrayLike | None = None) -> LikelihoodField:
     """A map: base fields (`acoustic_field`) placed in the world by their ``x_world_frame`` (or
     ``x_world_frames``) and combined by the maximum, on a world-aligned raster."""
     fields = list(fields)
@@ -974,7 +986,7 @@ class MclResult:
         return int(k[0]) if k.size else -1
 
 
-def _weighted_spread(X, w):
+def _weighted_spread(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mx = w @ X[:, :2]
     ang = math.atan2(float(w @ np.sin(X[:, 2])), float(w @ np.cos(X[:, 2])))
     dx = X[:, :2] - mx
