@@ -322,7 +322,8 @@ def test_cli_success_json_summary(tmp_path, capsys):
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert rep["sections"]["intrinsics"]["holdout_rms_px"] == s["holdout_rms_px"]
     html = (tmp_path / "rep" / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 4 and "magnified" in html
+    assert html.count("data:image/png;base64,") == 5 and "magnified" in html     # + the projection σ map
+    assert s["verdict"] == "PASS" and s["reasons"] == [] and s["ok"] is True
 
 
 @needs_real
@@ -354,9 +355,11 @@ def test_copies_of_one_view_are_one_view(tmp_path, capsys):
     res = []
     for folder in (mixed, alone):
         o = tmp_path / f"{folder.name}.json"
+        # 5 distinct views: the calibration is written, but its verdict FAILs (exit 1) on the view count
         assert _run_cli(["calibrate", "intrinsics", "--images", str(folder), "--target", "chessboard:9x6:1mm",
-                         "--out", str(o), "--json", "--no-progress"]) == 0
+                         "--out", str(o), "--json", "--no-progress"]) == 1
         res.append(json.loads(capsys.readouterr().out))
+        assert res[-1]["verdict"] == "FAIL" and any("5 views used" in r for r in res[-1]["reasons"]) and o.exists()
     assert res[0]["n_views_used"] == res[1]["n_views_used"] == 5
     assert sum(v.startswith("duplicate_view") for v in res[0]["rejected"].values()) == 10
     assert res[0]["fx_px"] == pytest.approx(res[1]["fx_px"], rel=1e-9)
@@ -410,8 +413,11 @@ def test_cli_strict_and_lenient_with_one_bad_image(tmp_path, capsys):
             "--no-progress", "--holdout", "0"]
     assert _run_cli(base + ["--strict"]) == 2
     assert "zz_blank.png" in capsys.readouterr().err and not out.exists()
-    assert _run_cli(base + ["--json"]) == 0
+    # lenient: the blank image is listed and left out; 6 views leave k2 undetermined, so the
+    # verdict FAILs (exit 1) while the calibration file is still written
+    assert _run_cli(base + ["--json"]) == 1
     s = json.loads(capsys.readouterr().out)
+    assert s["verdict"] == "FAIL" and any("k2" in r for r in s["reasons"])
     assert s["n_views_used"] == 6 and list(s["rejected"]) == ["zz_blank.png"]
     assert s["rejected"]["zz_blank.png"].startswith("blank") and s["holdout_rms_px"] is None
     assert read_calibration(out).doc["provenance"]["images_rejected"] == s["rejected"]

@@ -77,7 +77,7 @@ def test_the_intrinsics_report_is_self_contained(tmp_path):
                                            detection_rejected={"b.png": "no corners"})
     html = html_path.read_text(encoding="utf-8")
     assert external_references(html) == []
-    assert html.count('src="data:image/png;base64,') == 4
+    assert html.count('src="data:image/png;base64,') == 5          # 4 plots + the projection-uncertainty map
     assert "0123" in html and not NOT_A_NUMBER.search(html.split("</style>", 1)[1])
 
 

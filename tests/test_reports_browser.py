@@ -146,15 +146,17 @@ def test_fits_1400_px_shows_every_figure_and_no_nan(seen, name):
 
 def test_the_station_page_is_titled_and_complete_on_its_own(pages, seen):
     """Issue 15, acceptance 4: the station report opened alone shows every figure — the four
-    intrinsics plots and the laser-plane residuals — and its laser plane and head geometry are
-    tables with units and σ, not JSON dumps."""
+    intrinsics plots and the laser-plane residuals, and since issue 16 the intrinsics'
+    projection-uncertainty map and that map with the stripes — and its laser plane and head
+    geometry are tables with units and σ, not JSON dumps."""
     html = pages["station"].read_text(encoding="utf-8")
     text = _seen(seen)["station"]["text"]
     assert re.search(r"<title>Station calibration — ULS100-SIM-0001</title>", html)
-    assert len(seen["station"]["images"]) == 5
+    assert len(seen["station"]["images"]) == 7
     assert "<pre" not in html and '{"normal_cam"' not in html
     for label in ("Station verdict", "Laser plane", "Head geometry", "Camera intrinsics", "unit normal n, camera frame",
-                  "zero offset", "gear backlash", "T_head_cam"):
+                  "zero offset", "gear backlash", "T_head_cam", "intrinsics verdict",
+                  "3-D point uncertainty where the stripe falls"):
         assert label in text, label
     assert re.search(r"offset d \(n · p = d\), camera frame\s+[\d.]+\s+mm\s+[\d.]+\s+mm", text)
 

@@ -80,6 +80,7 @@ if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
     from ulscal.calib.intrinsics import IntrinsicsResult
+    from ulscal.calib.verdict import IntrinsicsVerdict
     from ulscal.scanner.device import DeviceProfile, PortSpec
 
 __all__ = [
@@ -225,7 +226,8 @@ def device_sections(device: DeviceProfile) -> dict[str, Any]:
 def calibration_from_intrinsics(result: IntrinsicsResult, *, serial_number: str, device_name: str | None = None,
                                 device: DeviceProfile | None = None, target: dict[str, Any] | None = None,
                                 images_rejected: dict[str, Any] | None = None,
-                                command_line: Iterable[str] | None = None, laser_plane: dict[str, Any] | None = None) -> Calibration:
+                                command_line: Iterable[str] | None = None, laser_plane: dict[str, Any] | None = None,
+                                verdict: IntrinsicsVerdict | None = None) -> Calibration:
     """Build a calibration document from an `IntrinsicsResult`.
 
     Parameters
@@ -245,6 +247,9 @@ def calibration_from_intrinsics(result: IntrinsicsResult, *, serial_number: str,
     command_line : list of str, optional
     laser_plane : dict, optional
         A laser-plane section (see the schema).
+    verdict : IntrinsicsVerdict, optional
+        Its verdict, reasons and checks go into the provenance (``verdict``, ``reasons``,
+        ``verdict_checks``).
 
     Returns
     -------
@@ -285,10 +290,13 @@ def calibration_from_intrinsics(result: IntrinsicsResult, *, serial_number: str,
         doc["laser_plane"] = laser_plane
     if device is not None:
         doc.update(device_sections(device))
-    doc["provenance"] = make_provenance(
+    provenance = make_provenance(
         images_used=result.views, images_rejected=rejected, figures=figures, target=target,
         command_line=command_line, outlier_rule=result.outlier_rule.describe() if result.outlier_rule else None,
         notes=result.notes)
+    if verdict is not None:
+        provenance.update(verdict=verdict.verdict, reasons=list(verdict.reasons), verdict_checks=list(verdict.checks))
+    doc["provenance"] = provenance
     doc = _plain(doc)
     validate_calibration(doc, require_checksum=False)
     return Calibration(doc)

@@ -425,17 +425,24 @@ def _orient_chessboard(img8: np.ndarray, corners: np.ndarray, cols: int, rows: i
     return keep[0][1].reshape(-1, 2), orientation
 
 
-def _board_extends(img8: np.ndarray, grid: np.ndarray) -> str | None:
-    """Side ("top", "bottom", "left", "right" in board terms) across which the checker pattern
-    continues beyond the detected grid, or None.
+def _alternation(v: np.ndarray) -> float:
+    """Anti-phase alternation of a row of cell values, detrended: the mean over the inner cells
+    of ``(-1)^k (v_k - (v_{k-1} + v_{k+1}) / 2) / 2`` — ``A`` for ``v_k = m + A (-1)^k`` and 0 for
+    a constant or linear run (the white margin under an illumination gradient), which a plain
+    ``mean((-1)^k v_k)`` over an odd number of cells would take for alternation."""
+    v = np.asarray(v, dtype=np.float64)
+    if v.size < 3:
+        return 0.0
+    a = v[1:-1] - 0.5 * (v[:-2] + v[2:])
+    return 0.5 * float(np.mean((-1.0) ** np.arange(1, v.size - 1) * a))
 
-    A board of ``cols × rows`` inner corners has one row of squares outside its outermost
-    corners and then its plain border. OpenCV sometimes finds a smaller grid inside a larger
-    board; then the squares go on. With the homography of the grid (corner index → pixel), the
-    row of cells one square further out is sampled: on the right board its colours do not
-    alternate (plain border); on a sub-grid they alternate in anti-phase with the outer squares.
-    Sides whose samples leave the image are not judged.
-    """
+
+def _grid_sides(img8: np.ndarray, grid: np.ndarray) -> dict:
+    """Per side of a (rows, cols, 2) corner grid (``"top"``, ``"bottom"``, ``"left"``, ``"right"``
+    in board terms), the alternation (`_alternation`) of the row of cells just outside its
+    outermost corners (``"in"``: on the right board its outer row of squares) and of the row one
+    square further out (``"out"``: on the right board the plain border), sampled through the
+    grid's homography; a side whose samples leave the image is left out."""
     import cv2
 
     rows, cols = grid.shape[:2]
@@ -443,7 +450,7 @@ def _board_extends(img8: np.ndarray, grid: np.ndarray) -> str | None:
     src = np.column_stack([ii.ravel(), jj.ravel()]).astype(np.float64)
     Hm, _ = cv2.findHomography(src, grid.reshape(-1, 2), 0)
     if Hm is None:
-        return None
+        return {}
     H, W = img8.shape
     sub = np.array([-0.2, 0.0, 0.2])
 
@@ -460,17 +467,93 @@ def _board_extends(img8: np.ndarray, grid: np.ndarray) -> str | None:
         "left": (lambda t: np.column_stack([np.full(rows + 1, t), np.arange(-1, rows) + 0.5]), -0.5, -1.5),
         "right": (lambda t: np.column_stack([np.full(rows + 1, t), np.arange(-1, rows) + 0.5]), cols - 0.5, cols + 0.5),
     }
+    out = {}
     for side, (cells, t_in, t_out) in sides.items():
         v_in, ok_in = row_values(cells(t_in))
         v_out, ok_out = row_values(cells(t_out))
-        if not (ok_in and ok_out):
-            continue
-        sign = (-1.0) ** np.arange(v_in.size)
-        a_in = float(np.mean(sign * v_in))
-        a_out = float(np.mean(sign * v_out))
-        if abs(a_in) > 5.0 and a_in * a_out < 0 and abs(a_out) > 0.5 * abs(a_in):
+        if ok_in and ok_out:
+            out[side] = {"in": _alternation(v_in), "out": _alternation(v_out)}
+    return out
+
+
+_OPPOSITE = {"top": "bottom", "bottom": "top", "left": "right", "right": "left"}
+
+
+def _continues(a: dict) -> bool:
+    """Whether the squares go on across a side of `_grid_sides`: its outer row of cells
+    alternates (> 5 DN) and the row one square further out alternates in anti-phase with it,
+    at least half as strongly."""
+    return abs(a["in"]) > 5.0 and a["in"] * a["out"] < 0 and abs(a["out"]) > 0.5 * abs(a["in"])
+
+
+def _board_extends(img8: np.ndarray, grid: np.ndarray) -> str | None:
+    """Side ("top", "bottom", "left", "right" in board terms) across which the checker pattern
+    continues beyond the detected grid, or None.
+
+    A board of ``cols × rows`` inner corners has one row of squares outside its outermost
+    corners and then its plain border. OpenCV sometimes finds a smaller grid inside a larger
+    board; then the squares go on. With the homography of the grid (corner index → pixel), the
+    row of cells one square further out is sampled (`_grid_sides`): on the right board its colours
+    do not alternate (plain border); on a sub-grid they alternate in anti-phase with the outer
+    squares. Sides whose samples leave the image are not judged.
+    """
+    for side, a in _grid_sides(img8, grid).items():
+        if _continues(a):
             return side
     return None
+
+
+def _extension_kind(img8: np.ndarray, grid: np.ndarray) -> tuple[str, str] | None:
+    """Why the squares continue beyond a grid: ``(kind, side)`` or None when they do not.
+
+    ``kind`` is ``"larger"`` when the row of squares just inside the grid's border alternates
+    on the side opposite to ``side`` too (every side of the grid is squares: a sub-grid of a
+    larger board), ``"shifted"`` when it does not there (the grid runs onto the board's plain
+    margin on that side and misses a row of squares on ``side``: a detector that locked onto a
+    grid shifted by one square, typical when squares are only a few pixels wide), and
+    ``"unknown"`` when the opposite side cannot be judged (outside the image).
+    """
+    sides = _grid_sides(img8, grid)
+    for side, a in sides.items():
+        if _continues(a):
+            opp = sides.get(_OPPOSITE[side])
+            if opp is None:
+                return "unknown", side
+            return ("larger" if abs(opp["in"]) > 0.3 * abs(a["in"]) else "shifted"), side
+    return None
+
+
+def _square_px(grid: np.ndarray) -> float:
+    """Median distance between neighbouring corners of a (rows, cols, 2) grid, px."""
+    g = np.asarray(grid, dtype=np.float64)
+    d = [np.linalg.norm(np.diff(g, axis=k), axis=-1).ravel() for k in (0, 1) if g.shape[k] > 1]
+    return float(np.median(np.concatenate(d))) if d else float("nan")
+
+
+def _extends_error(name: str, img8: np.ndarray, grid: np.ndarray, kind: str, side: str, cols: int, rows: int,
+                   method: str) -> DetectionError:
+    """The `DetectionError` for squares that continue beyond a found ``cols × rows`` grid."""
+    H, W = img8.shape
+    sq = _square_px(grid)
+    where = f"{method} found {cols}×{rows} corners (squares ≈ {sq:.0f} px in a {W}×{H} px image)"
+    if kind == "shifted":
+        return DetectionError(name, "shifted_grid",
+                              f"{where}, but that grid is shifted by one square: the squares continue beyond its "
+                              f"{side} edge while its {_OPPOSITE[side]} edge runs onto the board's plain margin. "
+                              "The board is probably the target's size and the detector locked onto a shifted "
+                              "grid" + (" at this low resolution: use images whose squares are ≥ 15 px"
+                                        if sq < 15 else ": retake the view sharper and evenly lit"))
+    if kind == "larger":
+        return DetectionError(name, "wrong_pattern_size",
+                              f"{where}, but the squares continue beyond the {side} edge of that grid and every "
+                              "edge of it is squares: the board is larger than the target; give the board's "
+                              "inner-corner counts (e.g. chessboard:COLSxROWS:SQUARE_mm)")
+    return DetectionError(name, "wrong_pattern_size",
+                          f"{where}, but the squares continue beyond the {side} edge of that grid (its "
+                          f"{_OPPOSITE[side]} edge is outside the image, so a grid shifted by one square cannot be "
+                          "told from a larger board): the board is larger than the target, or the view cuts it; "
+                          "give the board's inner-corner counts (e.g. chessboard:COLSxROWS:SQUARE_mm) or show the "
+                          "whole board")
 
 
 def _probe_pattern_size(img8: np.ndarray):
@@ -489,6 +572,34 @@ def _probe_pattern_size(img8: np.ndarray):
     if c.shape[0] != r * cc:
         return (int(cc), int(r), None)
     return (int(cc), int(r), c.reshape(r, cc, 2).astype(np.float64))
+
+
+def _smaller_grid_error(name: str, img8: np.ndarray, grid: np.ndarray, cols: int, rows: int) -> DetectionError:
+    """The `DetectionError` for a found grid smaller than the target: ``partial_grid`` when the
+    squares continue beyond it (part of a larger board was found: the detector failed on the
+    whole board), ``wrong_pattern_size`` when they do not on any side that can be judged (the
+    board really is that small)."""
+    H, W = img8.shape
+    r, c = grid.shape[:2]
+    sq = _square_px(grid)
+    sides = _grid_sides(img8, grid)
+    beyond = [s for s, a in sides.items() if _continues(a)]
+    what = f"only a {c}×{r} chessboard (inner corners) was found, not the target's {cols}×{rows}"
+    if beyond:
+        low = sq < 15
+        return DetectionError(name, "partial_grid",
+                              f"{what}, and the squares continue beyond its {', '.join(beyond)} edge"
+                              f"{'s' if len(beyond) > 1 else ''}: that is part of a larger board, so the detector "
+                              f"failed on the whole board (squares ≈ {sq:.0f} px in a {W}×{H} px image"
+                              + (": too low a resolution; use images whose squares are ≥ 15 px)" if low else
+                                 "); retake the view sharper, evenly lit and with the whole board in view"))
+    if len(sides) == 4:
+        return DetectionError(name, "wrong_pattern_size",
+                              f"{what}, and the squares end at its border on every side: the board is smaller than "
+                              "the target; give the board's inner-corner counts (e.g. chessboard:COLSxROWS:SQUARE_mm)")
+    return DetectionError(name, "wrong_pattern_size",
+                          f"{what}: the size may be wrong or part of the board hidden: give the board's inner-corner "
+                          "counts (e.g. chessboard:COLSxROWS:SQUARE_mm), or use images that show the whole board")
 
 
 def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str, size_check: bool = True):
@@ -510,6 +621,7 @@ def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str, siz
     corners = None
     method = None
     found = None          # (cols, rows) of the largest chessboard the probe sees, once probed
+    probe_grid = None     # its corners (rows, cols, 2), when the probe gives them
     for k, (meth, fn) in enumerate(attempts):
         try:
             ok, c = fn()
@@ -523,18 +635,19 @@ def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str, siz
             # target means the pattern size is wrong (the fallbacks cannot find it either).
             probe = _probe_pattern_size(img8)
             if probe is not None:
-                found = probe[:2]
-                if probe[2] is not None and sorted(found) == sorted((cols, rows)) \
-                        and _board_extends(img8, probe[2]) is not None:
-                    raise DetectionError(name, "wrong_pattern_size",
-                                         f"a {cols}×{rows} grid of corners was found, but the squares continue "
-                                         "beyond it: the board is larger than the target; give the board's "
-                                         "inner-corner counts (e.g. chessboard:COLSxROWS:SQUARE_mm)")
+                found, probe_grid = probe[:2], probe[2]
+                if probe_grid is not None and sorted(found) == sorted((cols, rows)):
+                    ext = _extension_kind(img8, probe_grid)
+                    if ext is not None:
+                        raise _extends_error(name, img8, probe_grid, *ext, probe_grid.shape[1],
+                                             probe_grid.shape[0], "findChessboardCornersSB")
             if found is not None and found[0] * found[1] > n_target:
                 break
     if corners is None:
         if found is not None and sorted(found) != sorted((cols, rows)):
             more = found[0] * found[1] > n_target
+            if not more and probe_grid is not None:
+                raise _smaller_grid_error(name, img8, probe_grid, cols, rows)
             raise DetectionError(
                 name, "wrong_pattern_size",
                 (f"a {found[0]}×{found[1]} chessboard (inner corners) is in the image, but the target is "
@@ -548,12 +661,9 @@ def _detect_chessboard(img: np.ndarray, img8: np.ndarray, target, name: str, siz
                              "findChessboardCornersSB): the whole board must be in view, in focus and lit; "
                              "check the pattern size (inner corners, not squares)")
     corners, orientation = _orient_chessboard(img8, corners, cols, rows)
-    side = _board_extends(img8, corners.reshape(rows, cols, 2)) if size_check else None
-    if side is not None:
-        raise DetectionError(name, "wrong_pattern_size",
-                             f"OpenCV found {cols}×{rows} corners, but the squares continue beyond the "
-                             f"{side} edge of that grid: the board is larger than the target; give the board's "
-                             "inner-corner counts (e.g. chessboard:COLSxROWS:SQUARE_mm)")
+    ext = _extension_kind(img8, corners.reshape(rows, cols, 2)) if size_check else None
+    if ext is not None:
+        raise _extends_error(name, img8, corners.reshape(rows, cols, 2), *ext, cols, rows, method)
     hw = subpix_half_windows(corners.reshape(rows, cols, 2))
     refined = _refine(img, corners, hw)
     ids = np.arange(n_target)

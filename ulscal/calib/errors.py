@@ -30,6 +30,10 @@ REASONS = {
     "blank": "the image has no contrast (lens cap on, no light, or an empty frame)",
     "pattern_not_found": "no chessboard / ChArUco board of the requested size was found",
     "wrong_pattern_size": "a board of another size than the requested one was found",
+    "shifted_grid": ("a grid of the requested size was found shifted by one square onto the board's margin "
+                     "(typical when the squares are only a few pixels wide): the board is probably the right size"),
+    "partial_grid": ("only part of the board's grid was found, and its squares continue beyond it: the detector "
+                     "failed on the whole board (low resolution, blur, glare), not a board of another size"),
     "too_few_corners": "too few target corners were detected to use the view",
     "collinear_corners": "the detected corners lie on one line (no constraint on the view)",
 }

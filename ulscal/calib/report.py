@@ -10,10 +10,12 @@ so the page can be mailed alone; laid out by `ulscal.io.report_html`, the builde
 report shares) and the PNG files beside them. A section with ``in_json = False`` shows on the
 page only (the station's verdict, laser plane and head: their numbers are in ``station.json``).
 
-`IntrinsicsSection` shows an `IntrinsicsResult`: residual vectors over the image (quiver, with
-the arrow scale stated), per-view RMS bars (rejected views marked), corner coverage map, residual
-histogram, parameters ± σ, the held-out RMS, the worst residuals and every rejected file with
-its reason.
+`IntrinsicsSection` shows an `IntrinsicsResult`: its verdict (PASS / WARN / FAIL with the
+reasons and every criterion against its limits, `ulscal.calib.verdict`), residual vectors over
+the image (quiver, with the arrow scale stated), per-view RMS bars (rejected views marked),
+corner coverage map, residual histogram, the projection-uncertainty heat map
+(`ulscal.calib.uncertainty.projection_uncertainty` at the verdict's working distance),
+parameters ± σ, the held-out RMS, the worst residuals and every rejected file with its reason.
 """
 
 from __future__ import annotations
@@ -28,7 +30,10 @@ import numpy as np
 from ulscal.io.files import to_plain
 from ulscal.io.report_html import Markup, figure, kv_table, num, page, png_bytes, table
 
-__all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report", "INTRINSICS_REPORT_FILES"]
+__all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report", "INTRINSICS_REPORT_FILES",
+           "verdict_html", "projection_uncertainty_figure", "projection_uncertainty_caption"]
+
+_VERDICT_CLASS = {"PASS": "ok", "WARN": "warn", "FAIL": "bad"}
 
 
 def _plain(x):
@@ -132,14 +137,19 @@ class IntrinsicsSection(Section):
     detection_rejected : dict, optional
         File → reason for images that gave no corners (they appear in the per-view chart and
         the rejected table).
+    verdict : IntrinsicsVerdict, optional
+        Default: `intrinsics_verdict` of ``result`` with the default thresholds.
     """
 
     key = "intrinsics"
     title = "Camera intrinsics"
 
-    def __init__(self, result, detection_rejected: dict | None = None):
+    def __init__(self, result, detection_rejected: dict | None = None, verdict=None):
+        from ulscal.calib.verdict import intrinsics_verdict
+
         self.r = result
         self.det_rejected = dict(detection_rejected or {})
+        self.verdict = verdict if verdict is not None else intrinsics_verdict(result)
 
     # ------------------------------------------------------------------ numbers
     def to_json(self) -> dict:
@@ -150,6 +160,13 @@ class IntrinsicsSection(Section):
         d["coverage_grid_counts"] = self.r.coverage_grid.tolist() if self.r.coverage_grid is not None else None
         d["rounds"] = _plain(self.r.rounds)
         d["quiver_scale"] = self._quiver_scale()
+        v = self.verdict
+        d["verdict"] = v.verdict
+        d["reasons"] = list(v.reasons)
+        d["verdict_checks"] = list(v.checks)
+        d["verdict_thresholds"] = v.thresholds.to_dict()
+        pu = v.projection
+        d["projection_uncertainty"] = dict(pu.summary(), sigma_px_grid=np.where(pu.valid, pu.sigma_px, np.nan).tolist())
         return _plain(d)
 
     def _all_residuals(self):
@@ -269,6 +286,10 @@ class IntrinsicsSection(Section):
         ax.set_title("Residual lengths")
         out.append(("residual_histogram", png_bytes(fig),
                     f"Lengths of the {len(mag)} residuals; the RMS is sqrt(mean |e|²) = {r.rms_px:.4f} px."))
+
+        # 5. projection uncertainty
+        out.append(("projection_uncertainty", projection_uncertainty_figure(self.verdict.projection, q),
+                    projection_uncertainty_caption(self.verdict.projection)))
         return out
 
     # ------------------------------------------------------------------ html
@@ -311,7 +332,7 @@ class IntrinsicsSection(Section):
         rule = (Markup("<p>Outlier rule: {}.</p>").format(r.outlier_rule.describe()) if r.outlier_rule
                 else Markup("<p>No outlier rejection.</p>"))
         notes = Markup("").join(Markup('<p class="note">{}</p>').format(n) for n in r.notes)
-        return (Markup("<h3>Figures</h3>") + figures_tbl + Markup("<h3>Parameters</h3>") + params
+        return (verdict_html(self.verdict) + Markup("<h3>Figures</h3>") + figures_tbl + Markup("<h3>Parameters</h3>") + params
                 + Markup("<p>σ from the Jacobian of the reprojection (poses eliminated), scaled by the residual "
                          "variance; OpenCV's stdDeviationsIntrinsics are in report.json (sigma_opencv). Unit 1: "
                          "a dimensionless distortion coefficient.</p>")
@@ -320,17 +341,80 @@ class IntrinsicsSection(Section):
                 + notes)
 
 
+def verdict_html(v) -> Markup:
+    """The verdict of an `IntrinsicsVerdict`: the word, its reasons and every criterion against its limits."""
+    cls = _VERDICT_CLASS[v.verdict]
+    head = Markup('<h3>Verdict: <span class="{}">{}</span></h3>').format(cls, v.verdict)
+    reasons = (Markup("<ul>") + Markup("").join(Markup("<li>{}</li>").format(x) for x in v.reasons)
+               + Markup("</ul>")) if v.reasons else Markup("<p>Every criterion passes.</p>")
+    rows = []
+    for c in v.checks:
+        op = "≥" if c["kind"] == "min" else "≤"
+        unit = c["unit"] if c["unit"] != "deg" else "°"
+        rows.append((c["check"], num(c["value"], 4, unit=unit, why="see the reason"),
+                     f"{op} {num(c['warn'], 4)} / {num(c['fail'], 4)}",
+                     Markup('<span class="{}">{}</span>').format(_VERDICT_CLASS[c["status"]], c["status"]),
+                     c["detail"]))
+    return (head + reasons + table(("criterion", "value", "limits WARN / FAIL", "result", "detail"), rows,
+                                   align="lrrlw")
+            + Markup('<p class="small">Limits: <code>ulscal calibrate intrinsics --thresholds FILE</code> '
+                     "(docs/calibration.md).</p>"))
+
+
+def projection_uncertainty_caption(pu) -> str:
+    """The caption of `projection_uncertainty_figure`."""
+    s = pu.summary()
+    return (f"Projection uncertainty: σ (worst direction) of the pixel of a point fixed in the camera frame at "
+            f"{pu.distance_m:g} m, from the intrinsics' covariance (first order), over a {pu.grid[0]}×{pu.grid[1]} "
+            f"grid of the image: median {num(s['median_sigma_px'], 3)} px, largest {num(s['max_sigma_px'], 3)} px "
+            f"(laterally {num(None if s['max_lateral_sigma_m'] is None else 1e3 * s['max_lateral_sigma_m'], 3)} mm "
+            "at that distance). Dots: the corners used; where there are none the distortion is extrapolated.")
+
+
+def projection_uncertainty_figure(pu, q_px=None, stripes=()) -> bytes:
+    """Heat map of `ProjectionUncertainty.sigma_px` over the image (PNG bytes), corners ``q_px`` (N, 2)
+    dotted, and the laser stripes ``stripes`` (`StripePointUncertainty`: ``q_px``, ``distance_m``) drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    W, H = pu.image_size
+    sig = np.where(pu.valid, pu.sigma_px, np.nan)
+    fig, ax = plt.subplots(figsize=(7.5, 7.5 * H / W + 0.6))
+    im = ax.imshow(sig, extent=(-0.5, W - 0.5, H - 0.5, -0.5), cmap="magma_r", vmin=0, interpolation="bilinear")
+    if np.isfinite(sig).sum() >= 4 and np.nanmax(sig) > np.nanmin(sig):
+        cs = ax.contour(pu.q_px[..., 0], pu.q_px[..., 1], sig, levels=6, colors="w", linewidths=0.7)
+        ax.clabel(cs, fmt="%.2g", fontsize=7)
+    if q_px is not None and len(q_px):
+        ax.plot(q_px[:, 0], q_px[:, 1], ".", ms=1.0, color="#3af")
+    for pt, colour in zip(stripes, ("#0af", "#0c6", "#fd0", "#f5f")):
+        if pt.q_px.size:
+            ax.plot(pt.q_px[:, 0], pt.q_px[:, 1], "-", lw=2, color=colour, label=f"stripe at {pt.distance_m:g} m")
+    if any(pt.q_px.size for pt in stripes):
+        ax.legend(fontsize=8, loc="lower right")
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_ylim(H - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    fig.colorbar(im, ax=ax, label="σ of the projection (px)", shrink=0.7)
+    ax.set_title(f"Projection uncertainty at {pu.distance_m:g} m" + (" and the laser stripe" if stripes else ""))
+    return png_bytes(fig)
+
+
 #: The files `write_intrinsics_report` writes into its folder (fnmatch patterns: the PNGs are
 #: ``<section key>_<figure>.png``), for `ulscal.io.files.refuse_overwriting_inputs`.
 INTRINSICS_REPORT_FILES = ("report.html", "report.json", f"{IntrinsicsSection.key}_*.png")
 
 
 def write_intrinsics_report(out_dir, result, *, detection_rejected: dict | None = None, title: str | None = None,
-                            meta: dict | None = None) -> tuple[Path, Path]:
+                            meta: dict | None = None, verdict=None) -> tuple[Path, Path]:
     """Write the intrinsics report (``report.html``, ``report.json``, PNGs) into ``out_dir``.
 
+    ``verdict`` (an `IntrinsicsVerdict`) defaults to the default thresholds' one.
     Returns (html_path, json_path).
     """
     rep = Report(title or "ulscal intrinsics calibration", meta=meta)
-    rep.add(IntrinsicsSection(result, detection_rejected))
+    rep.add(IntrinsicsSection(result, detection_rejected, verdict))
     return rep.write(out_dir)

@@ -17,14 +17,18 @@ the caller, ``ulscal calibrate station --sim`` or the demo: calib does not impor
 and does, in order (DESIGN §6, thesis §3.6):
 
 1. intrinsics from the board views and the rig's home view (`ulscal.calib.intrinsics`; the
-   rig's two perpendicular plates pin the principal point and focal length);
+   rig's two perpendicular plates pin the principal point and focal length), judged by the same
+   verdict as ``ulscal calibrate intrinsics`` (`ulscal.calib.verdict`, with the station's RMS and
+   coverage limits as its FAIL limits): a FAIL fails the station, a WARN is reported;
 2. the camera pose in the rig from the rig targets' corners (`estimate_pose`), hence
    ``T_head_cam = T_rig_head⁻¹ · T_rig_cam``;
 3. the laser plane from the laser-on/laser-off pairs on the rig's plates, all rig stops in one
    fit (`laser_plane.calibrate_laser_plane_stops`);
 4. the head geometry from the head scan (`head`);
 5. the verdict against configurable thresholds, the calibration file (only if every step ran:
-   a failed step leaves no file) and the report.
+   a failed step leaves no file) and the report, with the 3-D point error of the scanner at 0.5,
+   1 and 2 m where the stripe falls, from the intrinsics' and the laser plane's covariances
+   (`ulscal.calib.uncertainty.stripe_point_uncertainty`; in air, the head's σ not included).
 """
 
 from __future__ import annotations
@@ -43,6 +47,9 @@ if TYPE_CHECKING:
     from collections.abc import Sequence
 
     from _typeshed import StrPath
+
+    from ulscal.calib.uncertainty import StripePointUncertainty
+    from ulscal.calib.verdict import IntrinsicsVerdict
 
 __all__ = ["Thresholds", "StationResult", "run_station", "rig_pose_from_image", "rig_slides_m",
            "STATION_SCHEMA", "DEFAULT_RIG_STOPS", "DEFAULT_RIG_SLIDES_M", "station_report_files"]
@@ -94,6 +101,18 @@ class Thresholds:
         return cls(**d)
 
 
+    def intrinsics_thresholds(self):
+        """The limits of the intrinsics verdict at the station: the defaults, with this station's
+        RMS and coverage limits as the FAIL limits (the WARN limits no looser than them)."""
+        from ulscal.calib.verdict import IntrinsicsThresholds
+
+        d = IntrinsicsThresholds()
+        return IntrinsicsThresholds(**{**d.to_dict(), "rms_px_fail": self.rms_px_max,
+                                       "rms_px_warn": min(d.rms_px_warn, self.rms_px_max),
+                                       "coverage_min_fail": self.coverage_min,
+                                       "coverage_min_warn": max(d.coverage_min_warn, self.coverage_min)})
+
+
 @dataclass
 class StationResult:
     calibration: object
@@ -102,6 +121,8 @@ class StationResult:
     figures: dict[str, Any] = field(default_factory=dict)
     report_dir: Path | None = None
     seconds: float = 0.0
+    intrinsics_verdict: IntrinsicsVerdict | None = None          # the verdict of step 1
+    point_uncertainty: list[StripePointUncertainty] = field(default_factory=list)   # at 0.5, 1, 2 m
 
 
 def _check(checks, name, value, limit, kind="max", unit=""):
@@ -254,7 +275,13 @@ def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, ch
     _check(checks, "corner coverage", intr.coverage, thresholds.coverage_min, kind="min")
     _check(checks, "focal length σ/f", max(intr.sigma_of("fx_px") / cam.fx_px, intr.sigma_of("fy_px") / cam.fy_px),
            thresholds.focal_sigma_rel_max)
-    return det, rej, intr, home
+    from ulscal.calib.verdict import VERDICTS, intrinsics_verdict
+
+    verdict = intrinsics_verdict(intr, thresholds.intrinsics_thresholds())
+    checks.append({"check": "intrinsics verdict", "value": float(VERDICTS.index(verdict.verdict)),
+                   "limit": float(VERDICTS.index("WARN")), "kind": "max", "unit": "", "pass": verdict.passed,
+                   "verdict": verdict.verdict, "reasons": list(verdict.reasons)})
+    return det, rej, intr, home, verdict
 
 
 def _station_laser_plane(images: Path, meta: dict[str, Any], rig_model, home: _RigHome, intr, checks: list[Any],
@@ -389,15 +416,22 @@ def run_station(images_dir: StrPath, out_path: StrPath, *, device: str, rig: str
     meta, dev, rig_model, target = _station_inputs(images, device, rig)
     serial = serial or meta.get("serial_number") or dev.serial_number
     checks: list[Any] = []
-    det, rej, intr, home = _station_intrinsics(images, target, rig_model, dev, progress, checks, thresholds)
+    det, rej, intr, home, verdict = _station_intrinsics(images, target, rig_model, dev, progress, checks, thresholds)
     pose, T_head_cam, lp = _station_laser_plane(images, meta, rig_model, home, intr, checks, thresholds)
     head_res = _station_head(images, meta.get("head_scan"), dev, T_head_cam, intr.camera, checks, thresholds)
     doc, passed, figures = _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial, target, rej,
                                              command_line, checks)
+    doc["provenance"]["intrinsics_verdict"] = verdict.verdict
+    doc["provenance"]["intrinsics_reasons"] = list(verdict.reasons)
+    from ulscal.calib.uncertainty import stripe_point_uncertainty
+
+    points = stripe_point_uncertainty(intr, lp)
     validate_calibration(doc, require_checksum=False)
     cal = Calibration(doc)
     write_calibration(out_path, cal)
-    res = StationResult(cal, checks, passed, figures, seconds=time.perf_counter() - t0)
+    res = StationResult(cal, checks, passed, figures, seconds=time.perf_counter() - t0, intrinsics_verdict=verdict,
+                        point_uncertainty=points)
+    res.figures["point_uncertainty"] = [pt.summary() for pt in points]
     res.figures["head"] = head_res.to_dict() if head_res is not None else None
     res.figures["laser_plane"] = lp.to_dict(T_head_cam)
     res.figures["T_head_cam"] = T_head_cam.tolist()
@@ -413,4 +447,4 @@ def station_report_files() -> tuple[str, ...]:
     `ulscal.io.files.refuse_overwriting_inputs`."""
     from ulscal.calib.report import INTRINSICS_REPORT_FILES
 
-    return (*INTRINSICS_REPORT_FILES, "station.json", "laser_plane_residuals.png")
+    return (*INTRINSICS_REPORT_FILES, "station.json", "laser_plane_residuals.png", "point_uncertainty_*.png")

@@ -1,6 +1,7 @@
 """The station report: one page, titled for the station run and complete on its own.
 
-``report.html`` shows the verdict and every check against its limit, the laser plane and the
+``report.html`` shows the verdict and every check against its limit (the intrinsics verdict with
+its reasons), the 3-D point error where the stripe falls, the laser plane and the
 head geometry as tables with units and σ, the camera pose in the head (``T_head_cam``) and the
 intrinsics section of `ulscal.calib.report`; every figure is embedded (the page mailed alone
 loses nothing). The numbers are in ``report.json`` (the intrinsics, as `write_intrinsics_report`
@@ -46,6 +47,12 @@ class _VerdictSection(Section):
                          ("station run time", num(self.seconds, 3, unit="s"))])
         rows = []
         for c in self.checks:
+            if "verdict" in c:                  # the intrinsics verdict: PASS / WARN pass, FAIL fails
+                rows.append((c["check"], Markup('<span class="{}">{}</span>').format(
+                    {"PASS": "ok", "WARN": "warn"}.get(c["verdict"], "bad"), c["verdict"]), "PASS or WARN",
+                    Markup('<span class="{}">{}</span>').format("ok" if c["pass"] else "bad",
+                                                                "pass" if c["pass"] else "FAIL")))
+                continue
             unit, k = _SHOWN.get(c["unit"], (c["unit"], 1.0))
             rows.append((c["check"], num(c["value"] * k, 4, unit=unit),
                          ("≤ " if c["kind"] == "max" else "≥ ") + num(c["limit"] * k, 4, unit=unit),
@@ -157,6 +164,49 @@ class _HeadSection(Section):
                 + Markup("<h3>Views</h3>") + views + Markup("<h3>Rejected views</h3>") + rejected)
 
 
+class _PointUncertaintySection(Section):
+    """The scanner's 3-D point error where the stripe falls at 0.5, 1 and 2 m (`stripe_point_uncertainty`)."""
+
+    key = "point_uncertainty"
+    title = "3-D point uncertainty where the stripe falls"
+    in_json = False
+
+    def __init__(self, points, projection):
+        self.points, self.projection = list(points), projection
+
+    def figures(self):
+        if self.projection is None:
+            return []
+        from ulscal.calib.report import projection_uncertainty_figure
+
+        return [("stripe_on_projection_uncertainty", projection_uncertainty_figure(self.projection, None, self.points),
+                 "The intrinsics' projection σ over the image (as in the intrinsics section) with the laser "
+                 "stripe at 0.5, 1 and 2 m drawn over it: the part of the map that matters for the scanner.")]
+
+    def html(self, figure_html):
+        mm = 1e3
+        rows = []
+        for pt in self.points:
+            s = pt.summary()
+            if not s["n_points"]:
+                rows.append((num(pt.distance_m, 3, unit="m"), "the stripe is outside the image", "", "", "", ""))
+                continue
+            rows.append((num(pt.distance_m, 3, unit="m"), f"{s['rows_px'][0]:.0f}–{s['rows_px'][1]:.0f}",
+                         num(s["sigma_m"]["median"] * mm, 3, unit="mm") + " / " + num(s["sigma_m"]["max"] * mm, 3),
+                         num(s["sigma_intrinsics_m"]["median"] * mm, 3, unit="mm"),
+                         num(s["sigma_plane_m"]["median"] * mm, 3, unit="mm"),
+                         num(s["sigma_depth_m"]["median"] * mm, 3, unit="mm")))
+        return (table(("depth", "stripe rows (px)", "3-D σ median / max", "intrinsics part (median)",
+                       "laser-plane part (median)", "depth σ (median)"), rows)
+                + Markup('<p class="small">1-σ error of a triangulated stripe point (sqrt of the trace of its '
+                         "covariance), in air in the camera frame, from the intrinsics' covariance (the pixel fixed, "
+                         "the ray moves) and the laser plane's (the plane turning about its stripe points' centroid "
+                         "and shifting along its normal), added as independent; the plane was fitted through the "
+                         "same intrinsics, so near the rig's plates the sum is an upper estimate. The stripe "
+                         "detector's own noise and the head's σ are not included.</p>")
+                + Markup("").join(figure_html.values()))
+
+
 def laser_plane_figure(lp) -> bytes | None:
     """Laser-plane residuals (mm) against image row, per plate, as PNG bytes; None without residuals."""
     if lp.residuals_m is None or len(lp.residuals_m) == 0:
@@ -193,11 +243,17 @@ def write_station_report(report_dir, intr, detection_rejected: dict, lp, head_re
     rep.add(_LaserPlaneSection(lp, res.figures["T_head_cam"]))
     if head_res is not None:
         rep.add(_HeadSection(head_res))
-    rep.add(IntrinsicsSection(intr, detection_rejected))
+    verdict = getattr(res, "intrinsics_verdict", None)
+    if getattr(res, "point_uncertainty", None):
+        rep.add(_PointUncertaintySection(res.point_uncertainty, verdict.projection if verdict is not None else None))
+    rep.add(IntrinsicsSection(intr, detection_rejected, verdict))
     rep.write(report_dir, page_title=f"Station calibration — {res.calibration.serial_number}",
               intro=[Markup("The verdict, the checks, the laser plane and the head geometry are also in "
                             "<code>station.json</code>.")])
     station = {"verdict": "PASS" if passed else "FAIL", "checks": checks, "laser_plane": lp.to_dict(),
-               "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds}
+               "head": head_res.to_dict() if head_res is not None else None, "seconds": res.seconds,
+               "intrinsics_verdict": verdict.verdict if verdict is not None else None,
+               "intrinsics_reasons": list(verdict.reasons) if verdict is not None else [],
+               "point_uncertainty": [pt.summary() for pt in getattr(res, "point_uncertainty", [])]}
     (report_dir / "station.json").write_text(json.dumps(to_plain(station), indent=1))
     return report_dir

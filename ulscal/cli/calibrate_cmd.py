@@ -13,9 +13,22 @@ Target grammar (``--target``)::
 
 (the ``mm`` suffix is optional; the numbers are millimetres).
 
-Exit codes: 0 success; 2 bad input (the typed error on stderr says what to do) — then no
+Verdict: every calibration is judged PASS, WARN or FAIL, with its reasons, by views used,
+reprojection RMS, held-out / train RMS, image coverage, board tilt spread, undetermined
+distortion terms and the projection uncertainty at a working distance (docs/calibration.md;
+``--thresholds FILE``: a JSON object of finite numbers overriding the default limits, keys
+views_min_warn, views_min_fail, rms_px_warn, rms_px_fail, holdout_ratio_warn,
+holdout_ratio_fail, coverage_min_warn, coverage_min_fail, tilt_spread_deg_min_warn,
+tilt_spread_deg_min_fail, distortion_sigma_corner_px_warn, distortion_sigma_corner_px_fail,
+projection_sigma_px_warn, projection_sigma_px_fail, working_distance_m). The verdict and its
+reasons are printed, in ``--json`` (``"verdict"``, ``"reasons"``; ``"ok"`` is false for FAIL),
+in the calibration file's provenance and in the report.
+
+Exit codes: 0 PASS or WARN; 1 FAIL (the calibration file and the report are still written, the
+verdict in them); 2 bad input (the typed error on stderr says what to do) — then no
 calibration file is written (an existing one is left untouched). An output (--out, --report
-files, the YAML exports) that would overwrite an input image is refused (exit 2).
+files, the YAML exports) that would overwrite an input image or the --thresholds file is
+refused (exit 2).
 """
 
 from __future__ import annotations
@@ -26,6 +39,7 @@ import sys
 __all__ = ["add_calibrate_parser", "run_intrinsics", "parse_holdout"]
 
 EXIT_OK = 0
+EXIT_FAIL = 1
 EXIT_BAD_INPUT = 2
 
 
@@ -79,6 +93,9 @@ def add_calibrate_parser(subparsers):
     i.add_argument("--opencv-yaml", metavar="FILE", type=PathArg("out-file"),
                    help="also export OpenCV FileStorage YAML")
     i.add_argument("--ros-yaml", metavar="FILE", type=PathArg("out-file"), help="also export ROS camera_info YAML")
+    i.add_argument("--thresholds", metavar="JSON", type=PathArg("in-file", "thresholds file", json=True),
+                   help="file of verdict limits overriding the defaults (a JSON object of numbers; keys in the "
+                        "description above and docs/calibration.md)")
     i.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     i.set_defaults(func=run_intrinsics)
     return stages
@@ -107,7 +124,8 @@ def _command_line(args) -> list[str]:
     cl = ["ulscal", "calibrate", "intrinsics", "--images", str(args.images), "--target", str(args.target),
           "--out", str(args.out), "--holdout", str(args.holdout), "--model", args.model]
     for opt, val in (("--serial", args.serial), ("--device", args.device), ("--report", args.report),
-                     ("--opencv-yaml", args.opencv_yaml), ("--ros-yaml", args.ros_yaml)):
+                     ("--opencv-yaml", args.opencv_yaml), ("--ros-yaml", args.ros_yaml),
+                     ("--thresholds", getattr(args, "thresholds", None))):
         if val is not None:
             cl += [opt, str(val)]
     if args.no_outlier_rejection:
@@ -139,6 +157,8 @@ def _refuse_overwriting_inputs(args) -> None:
     inputs = [(f"an input image of --images {args.images}", p) for p in images]
     if args.device and Path(args.device).is_file():
         inputs.append(("the device profile --device", args.device))
+    if getattr(args, "thresholds", None) and Path(args.thresholds).is_file():
+        inputs.append(("the --thresholds file", args.thresholds))
     outputs = [(f"{opt} {path}", path) for opt, path in (("--out", args.out), ("--opencv-yaml", args.opencv_yaml),
                                                           ("--ros-yaml", args.ros_yaml)) if path is not None]
     if args.report:
@@ -148,8 +168,25 @@ def _refuse_overwriting_inputs(args) -> None:
 
 
 # ----------------------------------------------------------------------------- handler
+def intrinsics_thresholds(path):
+    """The verdict limits: the defaults, or those of the ``--thresholds`` file (a JSON object of
+    finite numbers, keys of `IntrinsicsThresholds`; anything else is refused naming the file and
+    the key, `BadArgumentError`)."""
+    from ulscal.calib.errors import CalibrationError
+    from ulscal.calib.verdict import IntrinsicsThresholds
+    from ulscal.cli.validate import BadArgumentError, read_json_object
+
+    if not path:
+        return IntrinsicsThresholds()
+    doc = read_json_object(path, "--thresholds", "thresholds file")
+    try:
+        return IntrinsicsThresholds.from_dict(doc)
+    except CalibrationError as e:
+        raise BadArgumentError(f"--thresholds {path}: {e}") from None
+
+
 def run_intrinsics(args) -> int:
-    """Handler of ``ulscal calibrate intrinsics``: returns the exit code (0 or 2)."""
+    """Handler of ``ulscal calibrate intrinsics``: returns the exit code (0 PASS / WARN, 1 FAIL, 2 bad input)."""
     import json
 
     from ulscal.errors import UlscalError
@@ -180,6 +217,7 @@ def _run_intrinsics(args, rejected: dict) -> int:
 
     target = parse_target(args.target, what="--target")
     holdout = parse_holdout(args.holdout)
+    thresholds = intrinsics_thresholds(getattr(args, "thresholds", None))
     out = Path(args.out)
     for label, path in (("--out", out), ("--opencv-yaml", args.opencv_yaml), ("--ros-yaml", args.ros_yaml)):
         if path is not None and not Path(path).parent.resolve().is_dir():
@@ -231,22 +269,25 @@ def _run_intrinsics(args, rejected: dict) -> int:
                                names=[d.file for d in dets], corner_ids=[d.ids for d in dets], model=args.model,
                                outlier_rule=rule, holdout=holdout)
     rejected.update(res.rejected)
+    from ulscal.calib.verdict import exit_code_of, intrinsics_verdict
+
+    verdict = intrinsics_verdict(res, thresholds)
     if serial is None:
         serial = "unspecified"
         print("ulscal calibrate intrinsics: warning: no --serial or --device given: the file's serial number is "
               "'unspecified' and loading it with an expected serial number will refuse it", file=sys.stderr)
     cal = calibration_from_intrinsics(res, serial_number=serial, device=device, target=target.to_dict(),
                                       images_rejected={k: v for k, v in rejected.items() if k not in res.rejected},
-                                      command_line=_command_line(args))
+                                      command_line=_command_line(args), verdict=verdict)
     report_path = None
     if args.report:
         from ulscal.calib.report import write_intrinsics_report
 
         det_rej = {k: v for k, v in rejected.items() if k not in res.rejected}
         report_path, _ = write_intrinsics_report(
-            args.report, res, detection_rejected=det_rej,
+            args.report, res, detection_rejected=det_rej, verdict=verdict,
             meta={"serial_number": serial, "images": str(args.images), "target": args.target,
-                  "calibration_file": str(out)})
+                  "calibration_file": str(out), "verdict": verdict.verdict})
     # The calibration file last: if it exists, everything before it succeeded.
     written = write_calibration(out, cal)
     if args.opencv_yaml:
@@ -255,7 +296,8 @@ def _run_intrinsics(args, rejected: dict) -> int:
         export_ros_camera_info(args.ros_yaml, written)
     s = res.summary()
     summary = {
-        "ok": True,
+        "ok": verdict.verdict != "FAIL", "verdict": verdict.verdict, "reasons": list(verdict.reasons),
+        "verdict_checks": verdict.checks, "projection_uncertainty": verdict.projection.summary(),
         "rms_px": res.rms_px, "fx_px": res.camera.fx_px, "fy_px": res.camera.fy_px,
         "cx_px": res.camera.cx_px, "cy_px": res.camera.cy_px, "dist": s["dist"], "sigma": s["sigma"],
         "holdout_rms_px": s["holdout_rms_px"], "train_rms_px": s["train_rms_px"],
@@ -281,4 +323,7 @@ def _run_intrinsics(args, rejected: dict) -> int:
               + (f"; report {report_path}" if report_path else ""))
         for k, v in rejected.items():
             print(f"  rejected {k}: {v}")
-    return EXIT_OK
+        print(f"verdict: {verdict.verdict}" + ("" if verdict.reasons else " (every criterion passes)"))
+        for reason in verdict.reasons:
+            print(f"  {reason}")
+    return EXIT_OK if exit_code_of(verdict.verdict) == 0 else EXIT_FAIL

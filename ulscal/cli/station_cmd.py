@@ -28,6 +28,9 @@ the scanner's points move by more than --alert-mm (largest displacement at 0.5, 
 alert does not change the exit code).
 An --out or --report that would overwrite an input (station.json, the images under boards/, rig/,
 head/, or the --device, --rig or --thresholds file) is refused before anything is done.
+The intrinsics step is judged by the verdict of `ulscal calibrate intrinsics` (docs/calibration.md),
+with the station's rms_px_max and coverage_min as its FAIL limits: FAIL fails the station, WARN is
+reported. The report and station.json give the 3-D point error at 0.5, 1 and 2 m where the stripe falls.
 Exit code: 0 pass, 1 fail (a check out of its limit), 2 bad input."""
 
 
@@ -133,6 +136,11 @@ def run_station_cmd(args) -> int:
     else:
         w = max(len(c["check"]) for c in res.checks)
         for c in res.checks:
+            if "verdict" in c:
+                print(f"  {c['check']:<{w}}  {c['verdict']:<13} PASS or WARN  {'pass' if c['pass'] else 'FAIL'}")
+                for reason in c["reasons"]:
+                    print(f"    {reason}")
+                continue
             op = "≤" if c["kind"] == "max" else "≥"
             print(f"  {c['check']:<{w}}  {c['value']:.4g} {c['unit']:<6} {op} {c['limit']:.4g}  {'pass' if c['pass'] else 'FAIL'}")
         print(_record_line(rec, db))
