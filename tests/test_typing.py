@@ -54,8 +54,11 @@ def test_mypy_passes_on_the_public_modules():
 
 def test_mypy_checks_exactly_the_public_modules():
     assert sorted(CONFIG["files"]) == sorted(_module_file(m) for m in public_modules())
-    relaxed = {m for o in CONFIG.get("overrides", []) if "disallow_untyped_defs" in o for m in o["module"]}
-    assert relaxed <= public_modules()              # a relaxation names public modules only
+    # no public module is relaxed: every override is for third-party packages without types
+    relaxed = [o["module"] for o in CONFIG.get("overrides", []) if set(o) - {"module", "ignore_missing_imports"}]
+    assert relaxed == [], f"public modules with a relaxed mypy configuration: {relaxed}"
+    ours = [m for o in CONFIG.get("overrides", []) for m in o["module"] if m.startswith("ulscal")]
+    assert ours == [], ours
 
 
 def _unannotated(fn: object, *, skip_first: bool = False) -> list[str]:

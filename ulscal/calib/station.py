@@ -36,7 +36,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import numpy as np
 
@@ -48,8 +48,19 @@ if TYPE_CHECKING:
 
     from _typeshed import StrPath
 
+    from numpy.typing import ArrayLike
+
+    from ulscal.calib.detect import FolderDetection
+    from ulscal.calib.extrinsics import PoseEstimate
+    from ulscal.calib.head import HeadCalibration
+    from ulscal.calib.intrinsics import IntrinsicsResult
+    from ulscal.calib.laser_plane import LaserPlane
     from ulscal.calib.uncertainty import StripePointUncertainty
-    from ulscal.calib.verdict import IntrinsicsVerdict
+    from ulscal.calib.verdict import IntrinsicsThresholds, IntrinsicsVerdict
+    from ulscal.camera.pinhole import CameraModel
+    from ulscal.jigs.models import JigModel
+    from ulscal.jigs.targets import CharucoTarget, ChessboardTarget
+    from ulscal.scanner.device import DeviceProfile
 
 __all__ = ["Thresholds", "StationResult", "run_station", "rig_pose_from_image", "rig_slides_m",
            "STATION_SCHEMA", "DEFAULT_RIG_STOPS", "DEFAULT_RIG_SLIDES_M", "station_report_files"]
@@ -101,7 +112,7 @@ class Thresholds:
         return cls(**d)
 
 
-    def intrinsics_thresholds(self):
+    def intrinsics_thresholds(self) -> IntrinsicsThresholds:
         """The limits of the intrinsics verdict at the station: the defaults, with this station's
         RMS and coverage limits as the FAIL limits (the WARN limits no looser than them)."""
         from ulscal.calib.verdict import IntrinsicsThresholds
@@ -125,14 +136,23 @@ class StationResult:
     point_uncertainty: list[StripePointUncertainty] = field(default_factory=list)   # at 0.5, 1, 2 m
 
 
-def _check(checks, name, value, limit, kind="max", unit=""):
+def _check(checks: list[Any], name: str, value: float, limit: float, kind: str = "max", unit: str = "") -> None:
     ok = (value <= limit) if kind == "max" else (value >= limit)
     checks.append({"check": name, "value": float(value), "limit": float(limit), "kind": kind, "unit": unit,
                    "pass": bool(ok)})
 
 
-def rig_pose_from_image(image, path, rig_model, camera, T_cam_rig_guess=None, *, margin_px: float = 30.0,
-                        with_corners: bool = False):
+@overload
+def rig_pose_from_image(image: ArrayLike, path: StrPath, rig_model: JigModel, camera: CameraModel,
+                        T_cam_rig_guess: ArrayLike | None = ..., *, margin_px: float = ...,
+                        with_corners: Literal[False] = ...) -> PoseEstimate: ...
+@overload
+def rig_pose_from_image(image: ArrayLike, path: StrPath, rig_model: JigModel, camera: CameraModel,
+                        T_cam_rig_guess: ArrayLike | None = ..., *, margin_px: float = ...,
+                        with_corners: Literal[True]) -> tuple[PoseEstimate, np.ndarray, np.ndarray]: ...
+def rig_pose_from_image(image: ArrayLike, path: StrPath, rig_model: JigModel, camera: CameraModel,
+                        T_cam_rig_guess: ArrayLike | None = None, *, margin_px: float = 30.0,
+                        with_corners: bool = False) -> PoseEstimate | tuple[PoseEstimate, np.ndarray, np.ndarray]:
     """``T_cam_rig`` (`PoseEstimate`) from the corners of every rig target in a laser-off image;
     with ``with_corners`` also the corners used: ``(pose, corners_rig (N, 3), corners_px (N, 2))``.
 
@@ -187,7 +207,8 @@ class _RigHome:
     T_cam_rig_design: np.ndarray
 
 
-def _station_inputs(images: Path, device: str, rig: str | None):
+def _station_inputs(images: Path, device: str, rig: str | None
+                    ) -> tuple[dict[str, Any], DeviceProfile, JigModel, ChessboardTarget | CharucoTarget]:
     """``station.json`` of the folder ``images``, the device, the rig model and the board target.
 
     Returns
@@ -222,7 +243,9 @@ def _station_inputs(images: Path, device: str, rig: str | None):
     return meta, dev, rig_model, target
 
 
-def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, checks: list[Any], thresholds: Thresholds):
+def _station_intrinsics(images: Path, target: ChessboardTarget | CharucoTarget, rig_model: JigModel, dev: DeviceProfile,
+                        progress: bool, checks: list[Any], thresholds: Thresholds
+                        ) -> tuple[FolderDetection, dict[str, str], IntrinsicsResult, _RigHome, IntrinsicsVerdict]:
     """Step 1: the intrinsics from the board views and the rig's home view, with their checks.
 
     A first calibration on the distinct board views (copies of one pose are one view) gives the
@@ -284,8 +307,8 @@ def _station_intrinsics(images: Path, target, rig_model, dev, progress: bool, ch
     return det, rej, intr, home, verdict
 
 
-def _station_laser_plane(images: Path, meta: dict[str, Any], rig_model, home: _RigHome, intr, checks: list[Any],
-                         thresholds: Thresholds):
+def _station_laser_plane(images: Path, meta: dict[str, Any], rig_model: JigModel, home: _RigHome, intr: IntrinsicsResult,
+                         checks: list[Any], thresholds: Thresholds) -> tuple[PoseEstimate, np.ndarray, LaserPlane]:
     """Steps 2 and 3: the camera pose in the rig (hence ``T_head_cam``), then the laser plane from
     every rig stop (the first is the mounting position), with their checks.
 
@@ -325,7 +348,8 @@ def _station_laser_plane(images: Path, meta: dict[str, Any], rig_model, home: _R
     return pose, T_head_cam, lp
 
 
-def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list[Any], thresholds: Thresholds):
+def _station_head(images: Path, head_meta: dict[str, Any] | None, dev: DeviceProfile, T_head_cam: np.ndarray,
+                  cam: CameraModel, checks: list[Any], thresholds: Thresholds) -> HeadCalibration | None:
     """Step 4: the head geometry from the head scan (through the camera port, in air), with its
     checks; None without a ``head_scan`` in ``station.json``. A frame whose board is not found
     goes in as not found (`calibrate_head` lists it as rejected)."""
@@ -355,8 +379,10 @@ def _station_head(images: Path, head_meta, dev, T_head_cam, cam, checks: list[An
     return head_res
 
 
-def _station_document(intr, lp, head_res, pose, T_head_cam, dev, serial: str, target, rejected: dict[str, Any], command_line,
-                      checks: list[Any]):
+def _station_document(intr: IntrinsicsResult, lp: LaserPlane, head_res: HeadCalibration | None, pose: PoseEstimate,
+                      T_head_cam: np.ndarray, dev: DeviceProfile, serial: str, target: ChessboardTarget | CharucoTarget,
+                      rejected: dict[str, Any], command_line: Sequence[str] | None,
+                      checks: list[Any]) -> tuple[dict[str, Any], bool, dict[str, Any]]:
     """Step 5: the calibration document of the station run, with its verdict (not yet validated).
 
     Returns
