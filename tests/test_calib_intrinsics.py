@@ -322,7 +322,8 @@ def test_cli_success_json_summary(tmp_path, capsys):
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert rep["sections"]["intrinsics"]["holdout_rms_px"] == s["holdout_rms_px"]
     html = (tmp_path / "rep" / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 5 and "magnified" in html     # + the projection σ map
+    assert html.count("data:image/png;base64,") == 5 + 3 and "magnified" in html  # + the projection σ map
+    assert html.count("data:image/jpeg;base64,") == 2 * 25                        # + 3 diagnostics, 25 views
     assert s["verdict"] == "PASS" and s["reasons"] == [] and s["ok"] is True
 
 

@@ -77,7 +77,10 @@ def test_the_intrinsics_report_is_self_contained(tmp_path):
                                            detection_rejected={"b.png": "no corners"})
     html = html_path.read_text(encoding="utf-8")
     assert external_references(html) == []
-    assert html.count('src="data:image/png;base64,') == 5          # 4 plots + the projection-uncertainty map
+    assert html.count('src="data:image/png;base64,') == 8          # 4 plots + the projection-uncertainty map
+    #                                                                   + 3 diagnostics (poses, regions, leave-one-out)
+    assert html.count('src="data:image/jpeg;base64,') == 2 * 6      # per view: its thumbnail and full-size image
+    assert html.count("<img ") == 8 + 12
     assert "0123" in html and not NOT_A_NUMBER.search(html.split("</style>", 1)[1])
 
 

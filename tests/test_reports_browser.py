@@ -9,8 +9,9 @@ the visible text, and every image's decoded size. The checks:
 
 - the page does not scroll sideways at 1400 px (a table wider than its box scrolls inside it);
 - no visible ``nan`` / ``inf`` (a missing value reads "not measured — <why>");
-- every ``<img>`` is a ``data:`` URI that decodes (the page opened alone shows every figure:
-  issue 15, acceptance 4), and nothing refers to a file outside the page;
+- every ``<img>`` is a ``data:`` URI (PNG, or JPEG for the diagnostics' views of the images) that
+  decodes (the page opened alone shows every figure: issue 15, acceptance 4), and nothing refers
+  to a file outside the page;
 - a full-page PNG screenshot is written (into a temporary folder, or into
   ``$ULSCAL_SCREENSHOT_DIR`` when set).
 
@@ -40,7 +41,7 @@ _MEASURE = """<script>
 addEventListener("load", function () {
   var d = document.documentElement, text = document.body.innerText;
   var imgs = Array.prototype.map.call(document.images, function (i) {
-    return {data: i.src.indexOf("data:image/png;base64,") === 0, w: i.naturalWidth, h: i.naturalHeight,
+    return {data: new RegExp("^data:image/(png|jpeg);base64,").test(i.src), w: i.naturalWidth, h: i.naturalHeight,
             right: i.getBoundingClientRect().right};
   });
   var out = document.createElement("pre");
@@ -125,7 +126,8 @@ def _seen(seen) -> dict:
 def test_the_page_refers_to_no_file_and_has_no_script(pages, name):
     html = pages[name].read_text(encoding="utf-8")
     assert external_references(html) == [], name
-    assert html.count("<img ") == html.count('src="data:image/png;base64,'), name
+    assert html.count("<img ") == (html.count('src="data:image/png;base64,')
+                                   + html.count('src="data:image/jpeg;base64,')), name
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -147,16 +149,20 @@ def test_fits_1400_px_shows_every_figure_and_no_nan(seen, name):
 def test_the_station_page_is_titled_and_complete_on_its_own(pages, seen):
     """Issue 15, acceptance 4: the station report opened alone shows every figure — the four
     intrinsics plots and the laser-plane residuals, and since issue 16 the intrinsics'
-    projection-uncertainty map and that map with the stripes — and its laser plane and head
-    geometry are tables with units and σ, not JSON dumps."""
+    projection-uncertainty map and that map with the stripes, and the diagnostics' three plots
+    with a thumbnail and a full-size image of every intrinsics view — and its laser plane and
+    head geometry are tables with units and σ, not JSON dumps."""
     html = pages["station"].read_text(encoding="utf-8")
     text = _seen(seen)["station"]["text"]
     assert re.search(r"<title>Station calibration — ULS100-SIM-0001</title>", html)
-    assert len(seen["station"]["images"]) == 7
+    n_views = json.loads((pages["station"].parent / "report.json").read_text())["sections"]["intrinsics"]["n_views_used"]
+    assert n_views == 7                                              # 6 boards and the rig's home view
+    assert len(seen["station"]["images"]) == 7 + 3 + 2 * n_views
     assert "<pre" not in html and '{"normal_cam"' not in html
     for label in ("Station verdict", "Laser plane", "Head geometry", "Camera intrinsics", "unit normal n, camera frame",
                   "zero offset", "gear backlash", "T_head_cam", "intrinsics verdict",
-                  "3-D point uncertainty where the stripe falls"):
+                  "3-D point uncertainty where the stripe falls", "Diagnostics", "Board poses relative to the camera",
+                  "Views that most change the result (leave-one-out)"):
         assert label in text, label
     assert re.search(r"offset d \(n · p = d\), camera frame\s+[\d.]+\s+mm\s+[\d.]+\s+mm", text)
 

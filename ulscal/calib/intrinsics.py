@@ -62,6 +62,9 @@ __all__ = [
     "IntrinsicsResult",
     "calibrate_intrinsics",
     "corner_coverage",
+    "coverage_grid_shape",
+    "grid_cells",
+    "is_planar_target",
     "reprojection_residuals",
 ]
 
@@ -382,18 +385,46 @@ def corner_coverage(image_points, image_size, grid=None) -> tuple[float, np.ndar
     fraction : float
     counts : ndarray of int, shape (rows, cols)
     """
+    gc, gr = coverage_grid_shape(image_size, grid)
+    counts = np.zeros((gr, gc), dtype=np.int64)
+    for q in image_points:
+        iv, iu, ok = grid_cells(q, image_size, (gc, gr))
+        np.add.at(counts, (iv[ok], iu[ok]), 1)
+    return float(np.mean(counts > 0)), counts
+
+
+def coverage_grid_shape(image_size, grid=None) -> tuple[int, int]:
+    """``(cols, rows)`` of the coverage grid: ``grid``, or 10 columns and ``round(10 H / W)`` rows."""
     W, H = image_size
     if grid is None:
         grid = (10, max(1, int(round(10 * H / W))))
+    return int(grid[0]), int(grid[1])
+
+
+def grid_cells(q_px, image_size, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cell of each pixel in a ``(cols, rows)`` grid over the image (`corner_coverage`'s cells).
+
+    Cell ``(row j, col i)`` spans ``u`` in ``[i W / cols − 0.5, (i + 1) W / cols − 0.5)`` and ``v``
+    likewise with ``H / rows`` (pixel centres at integers, the image from −0.5 to W − 0.5).
+
+    Parameters
+    ----------
+    q_px : array_like, shape (N, 2)
+    image_size : (width_px, height_px)
+    grid : (cols, rows)
+
+    Returns
+    -------
+    row, col : ndarray of int, shape (N,)
+    inside : ndarray of bool, shape (N,)
+        The pixel is inside the image (``row`` and ``col`` are valid indices).
+    """
+    W, H = image_size
     gc, gr = int(grid[0]), int(grid[1])
-    counts = np.zeros((gr, gc), dtype=np.int64)
-    for q in image_points:
-        q = np.asarray(q, dtype=np.float64).reshape(-1, 2)
-        iu = np.floor((q[:, 0] + 0.5) / W * gc).astype(int)
-        iv = np.floor((q[:, 1] + 0.5) / H * gr).astype(int)
-        ok = (iu >= 0) & (iu < gc) & (iv >= 0) & (iv < gr)
-        np.add.at(counts, (iv[ok], iu[ok]), 1)
-    return float(np.mean(counts > 0)), counts
+    q = np.asarray(q_px, dtype=np.float64).reshape(-1, 2)
+    iu = np.floor((q[:, 0] + 0.5) / W * gc).astype(int)
+    iv = np.floor((q[:, 1] + 0.5) / H * gr).astype(int)
+    return iv, iu, (iu >= 0) & (iu < gc) & (iv >= 0) & (iv < gr)
 
 
 @dataclass
@@ -521,6 +552,13 @@ def _corner_id_arrays(corner_ids, imgs, names) -> list:
     return ids
 
 
+def is_planar_target(object_points_list) -> bool:
+    """True if every view's object points (N, 3) lie in the z = 0 plane of their board (OpenCV can
+    then initialise the calibration itself)."""
+    objs = [np.asarray(o, dtype=np.float64).reshape(-1, 3) for o in object_points_list]
+    return all(np.all(np.abs(o[:, 2]) <= 1e-12 * max(1.0, float(np.abs(o).max()))) for o in objs)
+
+
 def _initial_guess(objs, camera_guess: CameraModel | None, ndist: int):
     """``(K0, dist0)`` for OpenCV from ``camera_guess`` (distortion padded or cut to ``ndist``
     terms), or ``(None, None)``: OpenCV initialises a planar target itself.
@@ -530,7 +568,7 @@ def _initial_guess(objs, camera_guess: CameraModel | None, ndist: int):
     CalibrationError
         Non-planar object points without a guess.
     """
-    planar = all(np.all(np.abs(o[:, 2]) <= 1e-12 * max(1.0, float(np.abs(o).max()))) for o in objs)
+    planar = is_planar_target(objs)
     if camera_guess is not None:
         K0, dist0 = camera_guess.to_opencv()
         return K0, np.concatenate([dist0, np.zeros(max(0, ndist - dist0.size))])[:ndist]

@@ -16,6 +16,8 @@ the image (quiver, with the arrow scale stated), per-view RMS bars (rejected vie
 corner coverage map, residual histogram, the projection-uncertainty heat map
 (`ulscal.calib.uncertainty.projection_uncertainty` at the verdict's working distance),
 parameters ± σ, the held-out RMS, the worst residuals and every rejected file with its reason.
+`write_intrinsics_report` adds the "Diagnostics" section after it (`ulscal.calib.diagnostics_report`:
+per-image corners and residuals, board poses, residuals by region, leave-one-out).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from ulscal.io.files import to_plain
 from ulscal.io.report_html import Markup, figure, kv_table, num, page, png_bytes, table
 
 __all__ = ["Section", "Report", "IntrinsicsSection", "write_intrinsics_report", "INTRINSICS_REPORT_FILES",
-           "verdict_html", "projection_uncertainty_figure", "projection_uncertainty_caption"]
+           "verdict_html", "projection_uncertainty_figure", "projection_uncertainty_caption", "residual_arrow_scale",
+           "nice_floor", "image_axes"]
 
 _VERDICT_CLASS = {"PASS": "ok", "WARN": "warn", "FAIL": "bad"}
 
@@ -128,6 +131,32 @@ class Report:
         return html_path, json_path
 
 
+def _all_residuals(result) -> tuple[np.ndarray, np.ndarray]:
+    """The observed corners (N, 2) and their residuals (N, 2) of every used view, px."""
+    q = np.concatenate([result.image_points[n] for n in result.views])
+    e = np.concatenate([result.residuals_px[n] for n in result.views])
+    return q, e
+
+
+def residual_arrow_scale(result, fraction: float = 0.04) -> float:
+    """Arrow magnification of the residual plots: the 99th-percentile residual is drawn ``fraction``
+    of the image width long (4 %), rounded down to 1, 2 or 5 × 10^k."""
+    _, e = _all_residuals(result)
+    m = float(np.percentile(np.hypot(e[:, 0], e[:, 1]), 99)) if e.size else 0.0
+    if m <= 0:
+        return 1.0
+    return nice_floor(fraction * result.image_size[0] / m)
+
+
+def nice_floor(s: float) -> float:
+    """``s`` (> 0) rounded down to 1, 2 or 5 × 10^k."""
+    k = math.floor(math.log10(s))
+    for mult in (5, 2, 1):
+        if mult * 10 ** k <= s:
+            return float(mult * 10 ** k)
+    return float(10 ** k)
+
+
 class IntrinsicsSection(Section):
     """The intrinsics calibration: figures, parameters ± σ, held-out RMS, rejected files.
 
@@ -170,24 +199,10 @@ class IntrinsicsSection(Section):
         return _plain(d)
 
     def _all_residuals(self):
-        r = self.r
-        q = np.concatenate([r.image_points[n] for n in r.views])
-        e = np.concatenate([r.residuals_px[n] for n in r.views])
-        return q, e
+        return _all_residuals(self.r)
 
     def _quiver_scale(self) -> float:
-        """Arrow magnification: the 99th-percentile residual is drawn 4 % of the image width long,
-        rounded down to 1, 2 or 5 × 10^k."""
-        _, e = self._all_residuals()
-        m = float(np.percentile(np.hypot(e[:, 0], e[:, 1]), 99)) if e.size else 0.0
-        if m <= 0:
-            return 1.0
-        s = 0.04 * self.r.image_size[0] / m
-        k = math.floor(math.log10(s))
-        for mult in (5, 2, 1):
-            if mult * 10 ** k <= s:
-                return float(mult * 10 ** k)
-        return float(10 ** k)
+        return residual_arrow_scale(self.r)
 
     # ------------------------------------------------------------------ plots
     def figures(self) -> list:
@@ -361,6 +376,17 @@ def verdict_html(v) -> Markup:
                      "(docs/calibration.md).</p>"))
 
 
+def image_axes(ax, image_size) -> None:
+    """Matplotlib axes over an image of ``(width_px, height_px)``: pixel centres at integers, v
+    downwards, equal scales, labelled u and v (px)."""
+    W, H = image_size
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_ylim(H - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+
+
 def projection_uncertainty_caption(pu) -> str:
     """The caption of `projection_uncertainty_figure`."""
     s = pu.summary()
@@ -393,11 +419,7 @@ def projection_uncertainty_figure(pu, q_px=None, stripes=()) -> bytes:
             ax.plot(pt.q_px[:, 0], pt.q_px[:, 1], "-", lw=2, color=colour, label=f"stripe at {pt.distance_m:g} m")
     if any(pt.q_px.size for pt in stripes):
         ax.legend(fontsize=8, loc="lower right")
-    ax.set_xlim(-0.5, W - 0.5)
-    ax.set_ylim(H - 0.5, -0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("u (px)")
-    ax.set_ylabel("v (px)")
+    image_axes(ax, pu.image_size)
     fig.colorbar(im, ax=ax, label="σ of the projection (px)", shrink=0.7)
     ax.set_title(f"Projection uncertainty at {pu.distance_m:g} m" + (" and the laser stripe" if stripes else ""))
     return png_bytes(fig)
@@ -405,16 +427,24 @@ def projection_uncertainty_figure(pu, q_px=None, stripes=()) -> bytes:
 
 #: The files `write_intrinsics_report` writes into its folder (fnmatch patterns: the PNGs are
 #: ``<section key>_<figure>.png``), for `ulscal.io.files.refuse_overwriting_inputs`.
-INTRINSICS_REPORT_FILES = ("report.html", "report.json", f"{IntrinsicsSection.key}_*.png")
+INTRINSICS_REPORT_FILES = ("report.html", "report.json", f"{IntrinsicsSection.key}_*.png", "diagnostics_*.png")
 
 
 def write_intrinsics_report(out_dir, result, *, detection_rejected: dict | None = None, title: str | None = None,
-                            meta: dict | None = None, verdict=None) -> tuple[Path, Path]:
+                            meta: dict | None = None, verdict=None, images: dict | None = None,
+                            diagnostics=True) -> tuple[Path, Path]:
     """Write the intrinsics report (``report.html``, ``report.json``, PNGs) into ``out_dir``.
 
-    ``verdict`` (an `IntrinsicsVerdict`) defaults to the default thresholds' one.
-    Returns (html_path, json_path).
+    ``verdict`` (an `IntrinsicsVerdict`) defaults to the default thresholds' one. The
+    "Diagnostics" section (`ulscal.calib.diagnostics_report.DiagnosticsSection`) follows the
+    intrinsics: ``diagnostics`` is True (computed here, leave-one-out included), an
+    `IntrinsicsDiagnostics` already computed, or False (no section); ``images`` maps view names
+    to their image files (or arrays) for its per-image views. Returns (html_path, json_path).
     """
     rep = Report(title or "ulscal intrinsics calibration", meta=meta)
     rep.add(IntrinsicsSection(result, detection_rejected, verdict))
+    if diagnostics is not False:
+        from ulscal.calib.diagnostics_report import DiagnosticsSection
+
+        rep.add(DiagnosticsSection(result, None if diagnostics is True else diagnostics, images))
     return rep.write(out_dir)

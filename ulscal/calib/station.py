@@ -464,7 +464,9 @@ def run_station(images_dir: StrPath, out_path: StrPath, *, device: str, rig: str
     if report_dir is not None:
         from ulscal.calib.station_report import write_station_report
 
-        res.report_dir = write_station_report(report_dir, intr, rej, lp, head_res, checks, passed, res)
+        views = {d.file: Path(d.path) for d in det.detections if d.path}    # the diagnostics' per-image views
+        views[f"rig/{home.off_path.name}"] = home.off_path
+        res.report_dir = write_station_report(report_dir, intr, rej, lp, head_res, checks, passed, res, images=views)
     return res
 
 

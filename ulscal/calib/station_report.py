@@ -2,11 +2,12 @@
 
 ``report.html`` shows the verdict and every check against its limit (the intrinsics verdict with
 its reasons), the 3-D point error where the stripe falls, the laser plane and the
-head geometry as tables with units and σ, the camera pose in the head (``T_head_cam``) and the
-intrinsics section of `ulscal.calib.report`; every figure is embedded (the page mailed alone
-loses nothing). The numbers are in ``report.json`` (the intrinsics, as `write_intrinsics_report`
-writes them) and ``station.json`` (verdict, checks, laser plane, head); the PNGs are written
-beside them (``intrinsics_*.png``, ``laser_plane_residuals.png``).
+head geometry as tables with units and σ, the camera pose in the head (``T_head_cam``), the
+intrinsics section of `ulscal.calib.report` and its diagnostics (`ulscal.calib.diagnostics_report`:
+per-view corners and residuals, board poses, residuals by region, leave-one-out); every figure
+is embedded (the page mailed alone loses nothing). The numbers are in ``report.json`` (the intrinsics, as `write_intrinsics_report`
+writes them, with their ``diagnostics``) and ``station.json`` (verdict, checks, laser plane, head);
+the PNGs are written beside them (``intrinsics_*.png``, ``diagnostics_*.png``, ``laser_plane_residuals.png``).
 """
 
 from __future__ import annotations
@@ -231,11 +232,15 @@ def laser_plane_figure(lp) -> bytes | None:
 
 
 def write_station_report(report_dir, intr, detection_rejected: dict, lp, head_res, checks: list, passed: bool,
-                         res) -> Path:
+                         res, images: dict | None = None) -> Path:
     """Write the station report into ``report_dir`` (created; module docstring); returns the folder.
 
-    ``res`` is the run's `StationResult` (its calibration, run time and ``T_head_cam``).
+    ``res`` is the run's `StationResult` (its calibration, run time and ``T_head_cam``);
+    ``images`` maps the intrinsics' view names to their images (paths or arrays) for the
+    diagnostics' per-image views.
     """
+    from ulscal.calib.diagnostics_report import DiagnosticsSection
+
     report_dir = Path(report_dir)
     report_dir.mkdir(parents=True, exist_ok=True)
     rep = Report("ulscal intrinsics calibration")                # report.json: the intrinsics report's
@@ -247,6 +252,7 @@ def write_station_report(report_dir, intr, detection_rejected: dict, lp, head_re
     if getattr(res, "point_uncertainty", None):
         rep.add(_PointUncertaintySection(res.point_uncertainty, verdict.projection if verdict is not None else None))
     rep.add(IntrinsicsSection(intr, detection_rejected, verdict))
+    rep.add(DiagnosticsSection(intr, images=images))
     rep.write(report_dir, page_title=f"Station calibration — {res.calibration.serial_number}",
               intro=[Markup("The verdict, the checks, the laser plane and the head geometry are also in "
                             "<code>station.json</code>.")])

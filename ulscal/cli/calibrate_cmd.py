@@ -281,11 +281,12 @@ def _run_intrinsics(args, rejected: dict) -> int:
                                       command_line=_command_line(args), verdict=verdict)
     report_path = None
     if args.report:
+        from ulscal.calib.diagnostics_report import image_sources
         from ulscal.calib.report import write_intrinsics_report
 
         det_rej = {k: v for k, v in rejected.items() if k not in res.rejected}
         report_path, _ = write_intrinsics_report(
-            args.report, res, detection_rejected=det_rej, verdict=verdict,
+            args.report, res, detection_rejected=det_rej, verdict=verdict, images=image_sources(dets),
             meta={"serial_number": serial, "images": str(args.images), "target": args.target,
                   "calibration_file": str(out), "verdict": verdict.verdict})
     # The calibration file last: if it exists, everything before it succeeded.

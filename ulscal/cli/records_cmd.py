@@ -1,5 +1,6 @@
-"""`ulscal station history|diff`: the station's records of what it calibrated, and what a change of
-calibration means in millimetres (`ulscal.calib.records`, `ulscal.calib.compare`)."""
+"""`ulscal station history|diff|acquire`: the station's records of what it calibrated, what a change of
+calibration means in millimetres (`ulscal.calib.records`, `ulscal.calib.compare`), and the guided
+acquisition of its board views (`ulscal.cli.acquire_cmd`)."""
 
 from __future__ import annotations
 
@@ -25,14 +26,16 @@ Exit code: 0, or 2 (bad input)."""
 
 
 def add_station_records_parser(sub) -> None:
-    """Register ``station`` with ``history`` and ``diff`` on the top-level subparsers."""
+    """Register ``station`` with ``history``, ``diff`` and ``acquire`` on the top-level subparsers."""
     import argparse
 
     from ulscal.cli.validate import PathArg, Text
 
-    p = sub.add_parser("station", help="the factory station's records: history of a serial, diff of two calibrations",
-                       description="The factory station's records (`ulscal calibrate station` writes them).")
-    cmds = p.add_subparsers(title="what to show", metavar="WHAT", required=True)
+    p = sub.add_parser("station", help="the factory station: guided acquisition of board views; its records: history "
+                                       "of a serial, diff of two calibrations",
+                       description="The factory station: acquire its board views; its records (`ulscal calibrate "
+                                   "station` writes them).")
+    cmds = p.add_subparsers(title="what to do", metavar="WHAT", required=True)
     h = cmds.add_parser("history", help="every recorded calibration of a serial number: table and drift plots",
                         description=HISTORY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     h.add_argument("serial", metavar="SERIAL", type=Text("a serial number"), help="the scanner's serial number")
@@ -49,6 +52,9 @@ def add_station_records_parser(sub) -> None:
     d.add_argument("b", metavar="B.json", type=PathArg("in-file", "calibration file"), help="calibration B")
     d.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     d.set_defaults(func=run_diff)
+    from ulscal.cli.acquire_cmd import add_acquire_parser
+
+    add_acquire_parser(cmds)
 
 
 def _fmt(x, spec: str, empty: str = "—") -> str:

@@ -4,8 +4,9 @@ The intrinsics and station reports (`ulscal.calib.report`, `ulscal.calib.station
 report (`ulscal.metrology.report`) and the sonar corners page (`ulscal.msis.corners_report`)
 build their pages from these pieces, so every report looks alike and obeys the same rules:
 
-- **self-contained**: every figure is embedded as a ``data:image/png;base64`` URI (`figure`),
-  the CSS is inline and there is no script: a page mailed alone shows everything;
+- **self-contained**: every figure is embedded as a ``data:image/png;base64`` URI (`figure`;
+  photographs as ``data:image/jpeg``, `thumbnails` linking to full-size figures of the same
+  page), the CSS is inline and there is no script: a page mailed alone shows everything;
 - **fits a laptop screen**: the body is at most 80 em wide, images scale down to it, and a
   table wider than its box scrolls inside the box instead of widening the page;
 - **numbers with units and σ**: `num` formats a value, its 1-σ and unit alike everywhere;
@@ -31,7 +32,7 @@ import numpy as np
 from markupsafe import Markup, escape
 
 __all__ = ["Markup", "escape", "DASH", "NBSP", "NOT_MEASURED", "is_missing", "not_measured", "num", "vec", "table",
-           "kv_table", "matrix_table", "figure", "data_uri", "png_bytes", "page", "TEMPLATE_FILES"]
+           "kv_table", "matrix_table", "figure", "thumbnails", "data_uri", "png_bytes", "page", "TEMPLATE_FILES"]
 
 #: What a cell shows for "not applicable" (no tolerance on an untoleranced feature, …).
 DASH = "—"
@@ -181,10 +182,29 @@ def data_uri(data: bytes, mime: str = "image/png") -> str:
     return f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
 
 
-def figure(png: bytes, caption: str, *, file: str = "", alt: str | None = None) -> Markup:
+def figure(png: bytes, caption: str, *, file: str = "", alt: str | None = None, mime: str = "image/png",
+           id: str = "") -> Markup:
     """A ``<figure>`` with ``png`` embedded (a data: URI) and its caption; ``file`` names the
-    PNG written beside the page (shown in the caption, not linked)."""
-    return _blocks().figure(data_uri(png), caption, file, caption if alt is None else alt)
+    PNG written beside the page (shown in the caption, not linked). ``mime`` is the image's
+    type (``"image/jpeg"`` for a photograph); ``id`` makes the figure a link target."""
+    return _blocks().figure(data_uri(png, mime), caption, file, caption if alt is None else alt, id)
+
+
+def thumbnails(items: Iterable[tuple[str, bytes, str]], *, mime: str = "image/jpeg", id: str = "") -> Markup:
+    """A wrapping grid of small embedded images, each a link to an element of the page.
+
+    Parameters
+    ----------
+    items : iterable of (target_id, image_bytes, label)
+        Each thumbnail links to ``#target_id`` (e.g. a `figure` with that ``id`` further down,
+        the full-size image: "click for full size" without a script) and shows ``label`` under it.
+    mime : str
+        The images' type.
+    id : str
+        The grid's own id (a link back to it).
+    """
+    rows = [{"target": t, "src": data_uri(b, mime), "alt": label, "label": label} for t, b, label in items]
+    return _blocks().thumbnails(rows, id)
 
 
 def png_bytes(fig, dpi: int = 110, **savefig) -> bytes:
