@@ -4,7 +4,10 @@ On the virtual scanner (`ulscal.sim.station_camera`): the guided acquisition end
 that PASSes in fewer than 15 views, and 15 views of the same operator without guidance give a
 largest projection σ no smaller; near-duplicates and boardless grabs are refused; ``ulscal
 station acquire --port sim`` writes a folder that ``ulscal calibrate station`` calibrates; a
-silent port is exit 2 with nothing written.
+silent port is exit 2 with nothing written. The rig stops and the head scan over a real port
+(`ulscal.calib.acquire_station`): through a fake in-process device serving a simulated station's
+images, the folder is the simulated one and calibrates the same; over ``ulscal sim-device`` on a
+pty, one rig stop and the head scan are written.
 """
 
 from __future__ import annotations
@@ -144,4 +147,155 @@ def test_a_port_nobody_answers_is_exit_2_and_nothing_written(tmp_path, capsys):
         os.close(master)
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert rc == 2 and len(lines) == 1 and "no answer from" in lines[0]
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- rig stops and head scan
+class FakeStationDevice:
+    """A scanner in-process for the rig and head steps: serves the images of a simulated station
+    folder (`simulate_station`) — the rig pair of the slide the operator set, the head frame of the
+    step and approach direction the head is at — and records every call."""
+
+    def __init__(self, folder, sector=(-4699, 4699)):
+        self.folder, self.sector = folder, sector
+        self.meta = json.loads((folder / "station.json").read_text())
+        self.calls, self.slide_m, self.step, self.direction, self.homed = [], None, 7, 1, False
+
+    def capture_image(self, *, laser_on=True, exposure_us=0):
+        from ulscal.calib.detect import load_image
+
+        self.calls.append(("capture", bool(laser_on)))
+        if not self.homed:                                  # the rig: the pair of the slide set by the operator
+            st = next(s for s in self.meta["rig_stops"] if s["slide_m"] == self.slide_m)
+            return load_image(self.folder / "rig" / st["laser_on" if laser_on else "laser_off"]), {}
+        fr = next(f for f in self.meta["head_scan"]["frames"] if (f["step"], f["direction"]) == (self.step,
+                                                                                                  self.direction))
+        assert not laser_on
+        return load_image(self.folder / "head" / fr["file"]), {"step": self.step, "direction": self.direction}
+
+    def home(self):
+        self.calls.append(("home",))
+        self.direction, self.step, self.homed = (1 if self.step <= 0 else -1), 0, True
+
+    def move_to_step(self, step):
+        assert self.homed and self.sector[0] <= step <= self.sector[1]
+        self.calls.append(("move", int(step)))
+        self.direction, self.step = (1 if step >= self.step else -1), int(step)
+
+    def wait_idle(self, *, timeout_s=60.0):
+        self.calls.append(("wait",))
+
+
+@pytest.fixture(scope="module")
+def sim_station(tmp_path_factory):
+    from ulscal.calib.station import rig_slides_m
+    from ulscal.sim.station import simulate_station
+
+    return simulate_station("uls100", tmp_path_factory.mktemp("sim") / "station", n_boards=14, seed=2,
+                            rig_slides=rig_slides_m(3), progress=False)
+
+
+def test_rig_stops_and_head_scan_through_a_device_give_the_folder_run_station_reads(sim_station, tmp_path, dev):
+    import shutil
+
+    from ulscal.calib.acquire_station import (acquire_head_scan, acquire_rig_stops, record_station_steps,
+                                              update_station_json)
+    from ulscal.calib.detect import load_image
+    from ulscal.calib.head import load_head_fixture, plan_head_scan
+    from ulscal.calib.station import _station_inputs, rig_slides_m, run_station
+
+    fake = FakeStationDevice(sim_station)
+    out = tmp_path / "station"
+    shutil.copytree(sim_station / "boards", out / "boards")
+    slides = rig_slides_m(3)
+    asked = []
+
+    def ready(k, slide_m):                                   # the operator slides the rig, then says so
+        asked.append((k, slide_m))
+        fake.slide_m = slide_m
+        fake.calls.append(("ready", k))
+
+    stops = acquire_rig_stops(fake, out, slides, ready=ready)
+    fixture = load_head_fixture("head_fixture_uls100")
+    steps, dirs = plan_head_scan(dev, fixture)
+    head = acquire_head_scan(fake, out, steps, dirs, fixture=fixture.name, sector_steps=fake.sector)
+    record_station_steps(out, rig="calibration_rig_uls100", rig_stops=stops, head_scan=head)
+    update_station_json(out, {}, board_target="chessboard:9x6:30mm", device="uls100")
+
+    # The calls: per stop the operator, then laser off and laser on; the head homed, then the plan's
+    # positions in order, each approached in its plan's direction (20 steps of take-up before each sweep).
+    assert asked == list(enumerate(slides))
+    n_rig = 3 * len(slides)
+    assert fake.calls[:n_rig] == [c for k in range(len(slides)) for c in (("ready", k), ("capture", False),
+                                                                         ("capture", True))]
+    moves = [c[1] for c in fake.calls[n_rig:] if c[0] == "move"]
+    s0, top = int(steps[0]), int(steps[len(steps) // 2])
+    assert fake.calls[n_rig] == ("home",)
+    assert moves == [s0 - 20, *map(int, steps[:len(steps) // 2]), top + 20, *map(int, steps[len(steps) // 2:])]
+    assert [c for c in fake.calls[n_rig:] if c[0] == "capture"] == [("capture", False)] * len(steps)
+    # The layout is the simulated station's: same files, same pixels, same station.json sections.
+    meta, _, rig_model, _ = _station_inputs(out, "uls100", None)
+    assert meta["rig_stops"] == fake.meta["rig_stops"] and meta["head_scan"] == fake.meta["head_scan"]
+    assert rig_model.name == "calibration_rig_uls100"
+    for sub in ("rig", "head"):
+        names = sorted(p.name for p in (sim_station / sub).iterdir())
+        assert sorted(p.name for p in (out / sub).iterdir()) == names
+        for n in names:
+            assert np.array_equal(load_image(out / sub / n), load_image(sim_station / sub / n))
+    a = run_station(sim_station, tmp_path / "a.json", device="uls100", progress=False)
+    b = run_station(out, tmp_path / "b.json", device="uls100", progress=False)
+    assert b.passed and b.figures["head"] == a.figures["head"] and b.figures["laser_plane"] == a.figures["laser_plane"]
+
+
+def test_a_head_position_that_cannot_be_approached_in_its_direction_is_refused(sim_station, tmp_path):
+    from ulscal.calib.acquire_station import acquire_head_scan
+    from ulscal.calib.errors import CalibrationError
+
+    fake = FakeStationDevice(sim_station, sector=(-1667, 4699))
+    with pytest.raises(CalibrationError, match="cannot be approached with direction \\+1"):
+        acquire_head_scan(fake, tmp_path, [-1667], [1], fixture="f", sector_steps=fake.sector)
+    assert not (tmp_path / "head").exists()
+
+
+def test_station_acquire_over_sim_device_drives_the_rig_stop_and_the_head_scan(tmp_path, capsys, monkeypatch):
+    import io
+
+    from ulscal.sim.device_process import start_sim_device, stop_sim_device
+
+    proc, port = start_sim_device("--pty", "--source", "synthetic", "--no-pacing", "--motion-steps-per-s", "1e5")
+    out = tmp_path / "station"
+    try:
+        monkeypatch.setattr("sys.stdin", io.StringIO("\n\n"))    # Enter for the rig stop and the fixture
+        rc = main(["station", "acquire", "--port", port, "--timeout-s", "5", "--out", str(out), "--max-grabs", "3",
+                   "--grab-interval-s", "0", "--rig-stops", "1", "--json"])
+    finally:
+        assert stop_sim_device(proc) == 0
+    o = capsys.readouterr()
+    assert rc == 1, o.err                                      # no board in the synthetic scene: not enough views
+    doc = json.loads(o.out)
+    assert (doc["rig_stops"], doc["n_views"]) == (1, 0)
+    assert "rig stop 1/1: put the rig at slide position +0.0 mm" in o.err and "head fixture" in o.err
+    meta = json.loads((out / "station.json").read_text())
+    assert meta["rig_stops"] == [{"slide_m": 0.0, "laser_off": "laser_off.png", "laser_on": "laser_on.png"}]
+    frames = meta["head_scan"]["frames"]
+    assert doc["head_frames"] == len(frames) and [f["direction"] for f in frames] == [1] * (len(frames) // 2) + [-1] * (
+        len(frames) // 2)
+    assert all((out / "head" / f["file"]).is_file() for f in frames) and (out / "rig" / "laser_on.png").is_file()
+
+
+def test_stdin_closed_at_a_rig_stop_is_exit_2_and_nothing_written(tmp_path, capsys, monkeypatch):
+    import io
+
+    from ulscal.sim.device_process import start_sim_device, stop_sim_device
+
+    proc, port = start_sim_device("--pty", "--source", "synthetic", "--no-pacing", "--motion-steps-per-s", "1e5")
+    out = tmp_path / "station"
+    try:
+        monkeypatch.setattr("sys.stdin", io.StringIO(""))
+        rc = main(["station", "acquire", "--port", port, "--timeout-s", "5", "--out", str(out), "--max-grabs", "3",
+                   "--grab-interval-s", "0", "--rig-stops", "2", "--no-progress"])
+    finally:
+        assert stop_sim_device(proc) == 0
+    err = capsys.readouterr().err
+    assert rc == 2 and "stdin closed while waiting for the operator" in err
     assert not out.exists()

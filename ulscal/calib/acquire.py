@@ -572,20 +572,11 @@ class BoardAcquisition:
     # ------------------------------------------------------------------ output
     def write_boards(self, out_dir: StrPath) -> list[Path]:
         """Write the kept views as ``boards/board_NN.png`` in the station folder ``out_dir``."""
-        import cv2
-
-        from ulscal.io.files import atomic_write_bytes
+        from ulscal.calib.acquire_station import write_station_png
 
         boards = Path(out_dir) / "boards"
         boards.mkdir(parents=True, exist_ok=True)
-        paths = []
-        for det, img in zip(self.detections, self.images):
-            ok, png = cv2.imencode(".png", img)
-            if not ok:
-                raise CalibrationError(f"{det.file}: the image could not be encoded as PNG")
-            atomic_write_bytes(boards / det.file, png.tobytes())
-            paths.append(boards / det.file)
-        return paths
+        return [write_station_png(boards / det.file, img) for det, img in zip(self.detections, self.images)]
 
     def coverage_png(self, path: StrPath) -> Path:
         """The coverage figure: the map (corners per cell, the kept corners dotted, the projection
@@ -726,8 +717,7 @@ def record_acquisition(out_dir: StrPath, result: AcquisitionResult, *, board_tar
     Path
         ``out_dir/station.json``.
     """
-    from ulscal.calib.station import STATION_SCHEMA
-    from ulscal.errors import read_json_object
+    from ulscal.calib.acquire_station import update_station_json
     from ulscal.io.files import atomic_write_text
 
     out = Path(out_dir)
@@ -737,20 +727,12 @@ def record_acquisition(out_dir: StrPath, result: AcquisitionResult, *, board_tar
     acq.coverage_png(out / COVERAGE_PNG)
     summary = {**acq.summary(), "stopped": result.stopped, "guided": bool(guided)}
     atomic_write_text(out / ACQUISITION_JSON, json.dumps(summary, indent=1, allow_nan=False))
-    meta_path = out / "station.json"
-    meta: dict[str, Any] = (read_json_object(meta_path, CalibrationError, "station description")
-                            if meta_path.exists() else {"schema": STATION_SCHEMA})
-    meta.setdefault("board_target", board_target)
-    if serial_number:
-        meta.setdefault("serial_number", serial_number)
-    if device:
-        meta.setdefault("device", device)
     st = result.status
-    meta["acquisition"] = {"views": st.n_views, "grabs": st.n_grabs, "stopped": result.stopped, "verdict": st.verdict,
-                           "max_projection_sigma_px": st.max_projection_sigma_px, "guided": bool(guided),
-                           "summary": ACQUISITION_JSON, "coverage_png": COVERAGE_PNG}
-    atomic_write_text(meta_path, json.dumps(meta, indent=1, allow_nan=False))
-    return meta_path
+    return update_station_json(out, {"acquisition": {
+        "views": st.n_views, "grabs": st.n_grabs, "stopped": result.stopped, "verdict": st.verdict,
+        "max_projection_sigma_px": st.max_projection_sigma_px, "guided": bool(guided), "summary": ACQUISITION_JSON,
+        "coverage_png": COVERAGE_PNG}}, board_target=board_target, serial_number=serial_number or None,
+        device=device or None)
 
 
 # ----------------------------------------------------------------------------- next best view

@@ -15,15 +15,28 @@ most lowers the largest projection σ). Enough when the intrinsics verdict of th
 PASS and their largest projection σ over the image at --working-distance-m is at most
 --stop-sigma-ratio × the corner noise (docs/calibration.md, "Acquisition").
 
+Then, on a real PORT, the rig stops and the head scan, driven the same way:
+  rig   for each of the --rig-stops N stops (default 21: home, then -25..+25 mm along the rig's
+        slide axis) the terminal asks the operator to put the rig at that slide position and to
+        press Enter (a line on stdin), then grabs one laser-off and one laser-on image:
+        rig/laser_off.png, rig/laser_on.png (home), rig/stop_NN_laser_off.png / _laser_on.png;
+  head  the terminal asks for the scanner in its head fixture (Enter), then homes the head and
+        moves it through the head-scan plan of the fixture (one sweep up, the same positions
+        back down; the first position of each sweep approached from 20 motor steps before it,
+        so that the backlash is taken up as planned), one laser-off image per position:
+        head/head_NN.png.
+  station.json gets "rig", "rig_stops" (slide_m and file names) and "head_scan" (the fixture;
+  per frame the file, the step and the approach direction the device reports).
 --port sim: the virtual scanner's camera with a simulated operator moving the board (seeded by
 --seed; --random: the operator ignores the guidance), and the rig stops and the head scan
-rendered as `ulscal calibrate station --sim` renders them (--rig-stops). A real PORT gives the
-board views only: boards/, station.json; the rig and head images are still to be added.
+rendered as `ulscal calibrate station --sim` renders them (--rig-stops).
 
-Writes DIR/boards/board_NN.png, DIR/station.json (with "acquisition"), DIR/acquisition.json
-(every grab and why it was kept or refused) and DIR/acquisition_coverage.png (coverage map and
-bars). Exit code: 0 enough collected, 1 stopped before (--max-views / --max-grabs; the folder is
-written), 2 bad input or no answer from the port (nothing written)."""
+Writes DIR/boards/board_NN.png, DIR/rig/, DIR/head/, DIR/station.json (with "acquisition"),
+DIR/acquisition.json (every grab and why it was kept or refused) and
+DIR/acquisition_coverage.png (coverage map and bars): the folder `ulscal calibrate station
+--images DIR` reads. Exit code: 0 enough board views collected, 1 stopped before (--max-views /
+--max-grabs; the folder is written), 2 bad input, no answer from the port, or stdin closed
+while the operator was asked for a rig stop or the fixture (nothing written)."""
 
 
 def add_acquire_parser(cmds) -> None:
@@ -50,7 +63,7 @@ def add_acquire_parser(cmds) -> None:
                                                         "(default: %(default)s)")
     a.add_argument("--random", action="store_true", help="--port sim: the operator ignores the guidance (random poses)")
     a.add_argument("--rig-stops", type=Number(int, 1, 1000), default=None, metavar="N",
-                   help="--port sim: rig stops to render, 1..1000 (default: 21)")
+                   help="rig stops, 1..1000: home, then spread over ±25 mm along the slide axis (default: 21)")
     a.add_argument("--near-duplicate-px", type=POSITIVE, default=d.near_duplicate_px, metavar="PX",
                    help="refuse a view whose corners are within PX RMS of a kept view's (default: %(default)s)")
     a.add_argument("--stop-sigma-ratio", type=POSITIVE, default=d.stop_sigma_ratio, metavar="R",
@@ -89,8 +102,8 @@ def run_acquire(args) -> int:
                             stop_projection_sigma_px=args.stop_sigma_px, working_distance_m=args.working_distance_m,
                             max_views=args.max_views, max_grabs=args.max_grabs)
     sim = args.port == "sim"
-    if not sim and (args.random or args.rig_stops is not None):
-        raise BadArgumentError("--random and --rig-stops drive the simulated station: give them with --port sim")
+    if not sim and args.random:
+        raise BadArgumentError("--random drives the simulated operator: give it with --port sim")
     say = (lambda *_: None) if args.no_progress else (lambda text: print(text, file=sys.stderr, flush=True))
     size = (dev.camera.width_px, dev.camera.height_px)
 
@@ -116,8 +129,13 @@ def run_acquire(args) -> int:
         import time
 
         from ulscal.calib.acquire import ClientCamera
+        from ulscal.calib.head import load_head_fixture, plan_head_scan
+        from ulscal.jigs.models import load_jig
         from ulscal.protocol.client import ScannerClient
 
+        rig_model = load_jig(f"calibration_rig_{dev.name}")   # the plans exist before anything is grabbed
+        fixture = load_head_fixture(f"head_fixture_{dev.name}")
+        head_steps, head_dirs = plan_head_scan(dev, fixture)
         check_port(args.port)
         client = ScannerClient(args.port, baud=args.baud, address=args.address, rs485=args.rs485,
                                timeout_s=args.timeout_s)
@@ -132,6 +150,7 @@ def run_acquire(args) -> int:
         def guide(g):
             print(f"operator: {g.describe(size)}", file=sys.stderr, flush=True)
             time.sleep(args.grab_interval_s)
+    steps_doc: dict = {}
     try:
         with removing_new_folder_on_failure(out):
             res = acquire_boards(source, target, config=cfg, guide=guide, on_offer=on_offer)
@@ -143,6 +162,9 @@ def run_acquire(args) -> int:
                 simulate_station(args.device, out, n_boards=0, board_target=args.target, seed=args.seed,
                                  progress=not args.no_progress, workers=None,
                                  **({} if args.rig_stops is None else {"rig_slides": rig_slides_m(args.rig_stops)}))
+            else:
+                steps_doc = _rig_and_head(client, out, args, rig_model, fixture, head_steps, head_dirs,
+                                          info.sector_steps, say)
             meta = record_acquisition(out, res, board_target=args.target, serial_number=dev.serial_number,
                                       device=dev.name, guided=not (sim and args.random))
     finally:
@@ -150,8 +172,8 @@ def run_acquire(args) -> int:
             client.close()
     st = res.status
     if args.json:
-        print(json.dumps({"out": str(out), "station": str(meta), "stopped": res.stopped, **st.to_dict()}, indent=1,
-                         allow_nan=False))
+        print(json.dumps({"out": str(out), "station": str(meta), "stopped": res.stopped, **st.to_dict(),
+                          **steps_doc}, indent=1, allow_nan=False))
     else:
         sig = "—" if st.max_projection_sigma_px is None else f"{st.max_projection_sigma_px:.3f} px"
         print(f"{'enough' if res.done else 'NOT enough'} ({res.stopped}): {st.n_views} views kept of {st.n_grabs} "
@@ -159,6 +181,38 @@ def run_acquire(args) -> int:
               f"coverage {100 * st.coverage:.0f} %")
         for r in st.reasons:
             print(f"  {r}")
-        print(f"wrote {out} (boards/, station.json, acquisition.json, acquisition_coverage.png"
-              + (", rig/, head/" if sim else "; rig/ and head/ still to be taken") + ")")
+        print(f"wrote {out} (boards/, rig/, head/, station.json, acquisition.json, acquisition_coverage.png)")
     return 0 if res.done else 1
+
+
+def _ask_operator(text: str) -> None:
+    """Tell the operator what to do on stderr and wait for a line on stdin (Enter)."""
+    from ulscal.cli.validate import BadArgumentError
+
+    print(f"operator: {text}, then press Enter", file=sys.stderr, flush=True)
+    if sys.stdin.readline() == "":
+        raise BadArgumentError(f"stdin closed while waiting for the operator ({text}): nothing written")
+
+
+def _rig_and_head(client, out, args, rig_model, fixture, head_steps, head_dirs, sector_steps, say) -> dict:
+    """A real port: the rig stops and the head scan through ``client`` into ``out``
+    (`ulscal.calib.acquire_station`); returns the summary's part about them."""
+    from ulscal.calib.acquire_station import acquire_head_scan, acquire_rig_stops, record_station_steps
+    from ulscal.calib.station import DEFAULT_RIG_STOPS, rig_slides_m
+
+    slides = rig_slides_m(args.rig_stops or DEFAULT_RIG_STOPS)
+
+    def ready(k, slide_m):
+        home = " (home: the mounting position)" if k == 0 else ""
+        _ask_operator(f"rig stop {k + 1}/{len(slides)}: put the rig at slide position {1000 * slide_m:+.1f} mm{home}")
+
+    stops = acquire_rig_stops(client, out, slides, ready=ready,
+                              on_stop=lambda k, e: say(f"rig stop {k + 1}: {e['laser_off']}, {e['laser_on']}"))
+    _ask_operator(f"mount the scanner in the head fixture {fixture.name!r} ({len(head_steps)} head positions "
+                  "follow; the head homes first)")
+    head = acquire_head_scan(client, out, head_steps, head_dirs, fixture=fixture.name,
+                             sector_steps=None if sector_steps is None else tuple(sector_steps),
+                             on_frame=lambda k, e: say(f"head frame {k + 1}/{len(head_steps)}: step {e['step']} "
+                                                       f"(direction {e['direction']:+d}) {e['file']}"))
+    record_station_steps(out, rig=rig_model.name, rig_stops=stops, head_scan=head)
+    return {"rig_stops": len(stops), "head_frames": len(head["frames"])}

@@ -122,6 +122,7 @@ def _station_models(device_name: str, rig_name: str, board_target: str) -> tuple
 def _render_station_view(out: Path, ctx: tuple[str, str, str, int], kind: str, k: int,
                          what: Any) -> dict[str, Any] | None:
     """Render and write one station view (a worker's job); returns its entry in station.json."""
+    from ulscal.calib.acquire_station import head_frame_file, rig_stop_files
     from ulscal.geometry.transforms import invert
     from ulscal.sim.output import write_png
     from ulscal.sim.rig import render_rig_pair
@@ -135,14 +136,14 @@ def _render_station_view(out: Path, ctx: tuple[str, str, str, int], kind: str, k
         return None
     if kind == "rig":
         off, on = render_rig_pair(dev, rig, seed=seed, slide_m=what)
-        stem = "" if k == 0 else f"stop_{k:02d}_"
-        write_png(out / "rig" / f"{stem}laser_off.png", off.image)
-        write_png(out / "rig" / f"{stem}laser_on.png", on.image)
-        return {"slide_m": what, "laser_off": f"{stem}laser_off.png", "laser_on": f"{stem}laser_on.png"}
+        f_off, f_on = rig_stop_files(k)
+        write_png(out / "rig" / f_off, off.image)
+        write_png(out / "rig" / f_on, on.image)
+        return {"slide_m": what, "laser_off": f_off, "laser_on": f_on}
     s, d = what
     T_cam_board = invert(kin.T_body_head_at_step(s, d) @ dev.T_head_cam) @ fixture.T_body_board
     im = render_target_view(dev, fixture.target, T_cam_board, medium="water", n_water=1.0,
                             rng=np.random.default_rng([seed, 2, k]))
-    name = f"head_{k:02d}.png"
+    name = head_frame_file(k)
     write_png(out / "head" / name, im.image)
     return {"file": name, "step": s, "direction": d}
