@@ -489,3 +489,11 @@ def test_two_captures_in_one_file_are_refused_not_merged(tmp_path):
         list(iter_profiles(ab))
     with pytest.raises(RawCaptureFormatError, match="two captures"):
         RawCaptureWriter.resume(ab)
+    # a capture without a calibration checksum (allowed) gets the same typed error, not a TypeError
+    c = tmp_path / "c.ulsraw"
+    with RawCaptureWriter.create(c, header(checksum=None)) as w:
+        w.append(stripe(0))
+    cb = tmp_path / "cb.ulsraw"
+    cb.write_bytes(c.read_bytes() + b.read_bytes())
+    with pytest.raises(RawCaptureFormatError, match=r"two captures in one file.*calibration none"):
+        list(iter_profiles(cb))

@@ -39,6 +39,12 @@ if TYPE_CHECKING:
 __all__ = ["DamagedRegion", "CaptureSummary", "ProfileStream", "read_header", "iter_profiles", "summarize",
            "is_capture_file"]
 
+
+def _short(checksum: str | None) -> str:
+    """A calibration checksum as a message shows it: its first 12 hex digits, or "none" (a capture
+    may carry no calibration checksum)."""
+    return f"{checksum[:12]}…" if checksum else "none"
+
 _READ_BLOCK = 1 << 20
 
 
@@ -343,11 +349,8 @@ def _walk(f: BinaryIO, size: int, summary: CaptureSummary, *, decode: bool,
                     try:
                         h2 = CaptureHeader.from_dict(json.loads(payload.decode("ascii")))
                         h1 = summary.header
-                        # a null checksum (allowed) raises TypeError here, not caught: a known bug, kept as is
-                        other = (f" (the first of {h1.serial_number}, calibration "
-                                 f"{h1.calibration_checksum[:12]}…; "  # type: ignore[index]
-                                 f"the second of {h2.serial_number}, calibration "
-                                 f"{h2.calibration_checksum[:12]}…)"  # type: ignore[index]
+                        other = (f" (the first of {h1.serial_number}, calibration {_short(h1.calibration_checksum)}; "
+                                 f"the second of {h2.serial_number}, calibration {_short(h2.calibration_checksum)})"
                                  if h1 is not None else "")
                     except (UnicodeDecodeError, json.JSONDecodeError, RawCaptureFormatError):
                         pass
