@@ -257,3 +257,22 @@ def test_the_default_records_file(monkeypatch, tmp_path):
     monkeypatch.delenv("XDG_DATA_HOME")
     assert records.default_db_path() == Path.home() / ".local" / "share" / "ulscal" / "station_records.sqlite"
     assert np.isfinite(records.DEFAULT_ALERT_MM)
+
+
+def test_a_calibration_that_loses_every_point_fires_the_alert(cal, tmp_path):
+    """The laser moved to the other side of the camera: B triangulates none of A's stripe pixels.
+    No point moves (nothing to measure), but the alert must fire, and say why."""
+    a = cal.to_dict()
+    b = cal.to_dict()
+    T = np.array(b["laser"]["T_head_laser"], dtype=float)
+    T[0, 3] = -T[0, 3]
+    b["laser"]["T_head_laser"] = T.tolist()
+    d = diff_calibrations(a, b)
+    assert d.n_lost > 0 and all(r.n_points == 0 for r in d.ranges), d
+    db = tmp_path / "r.sqlite"
+    records.add_record(db, a, alert_mm=3.0)
+    rec = records.add_record(db, b, alert_mm=3.0)
+    assert rec.alert.fired and rec.alert.max_mm == 0.0
+    assert sum(r["n_lost"] for r in rec.alert.ranges) == d.n_lost
+    same = records.add_record(db, b, alert_mm=3.0)          # the same calibration again: nothing lost, no alert
+    assert not same.alert.fired and same.alert.max_mm == 0.0

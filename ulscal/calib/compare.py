@@ -99,8 +99,13 @@ class CalibrationDiff:
 
     @property
     def max_mm(self) -> float:
-        """The largest displacement over every range, mm."""
+        """The largest displacement over every range, mm (of the points both calibrations triangulate)."""
         return max((r.max_mm for r in self.ranges), default=0.0)
+
+    @property
+    def n_lost(self) -> int:
+        """Points of A that B cannot triangulate, over every range: a change no displacement measures."""
+        return sum(r.n_lost for r in self.ranges)
 
     def to_dict(self) -> dict:
         d = asdict(self)

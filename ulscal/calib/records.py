@@ -102,7 +102,8 @@ class RecordAlert:
     drift_mm : float or None
         Largest point displacement against the serial's first record, mm.
     fired : bool
-        ``max_mm > threshold_mm``.
+        ``max_mm > threshold_mm``, or the new calibration loses points the previous one
+        triangulates (``n_lost`` of a range > 0: a change no displacement measures).
     """
 
     previous_id: int | None
@@ -466,7 +467,8 @@ def add_record(path, cal, *, note: str | None = None, calibration_path=None, ale
 def _compare(cal, prev, first, alert_mm, diff_options) -> RecordAlert:
     """The `RecordAlert` of ``cal`` against the previous and the first record (rows ``(id,
     calibration_json)`` or None). Calibrations that cannot be compared (one of them camera-only,
-    images of different sizes) give no displacement and no alert."""
+    images of different sizes, a geometry the comparison refuses) give no displacement and no
+    alert; the record is kept all the same."""
     from ulscal.calib.calfile import Calibration
     from ulscal.calib.compare import SCANNER_SECTIONS, diff_calibrations
 
@@ -477,7 +479,10 @@ def _compare(cal, prev, first, alert_mm, diff_options) -> RecordAlert:
         old = json.loads(row[1])
         if any(k not in d for d in (old, cal.doc) for k in SCANNER_SECTIONS) or size(old) != size(cal.doc):
             return None
-        return diff_calibrations(Calibration(old), cal, **diff_options)
+        try:
+            return diff_calibrations(Calibration(old), cal, **diff_options)
+        except UlscalError:           # e.g. degenerate geometry in an old record: recorded, not compared
+            return None
 
     if alert_mm is None:
         return RecordAlert(prev[0] if prev else None, None, None)
@@ -489,7 +494,7 @@ def _compare(cal, prev, first, alert_mm, diff_options) -> RecordAlert:
     drift = d if first[0] == prev[0] else moved(first)
     ranges = tuple(asdict(r) for r in d.ranges)
     return RecordAlert(prev[0], float(alert_mm), d.max_mm, ranges, None if drift is None else drift.max_mm,
-                       d.max_mm > float(alert_mm))
+                       d.max_mm > float(alert_mm) or d.n_lost > 0)
 
 
 # ----------------------------------------------------------------------------- the plot

@@ -158,6 +158,11 @@ def _record_line(rec, db) -> str:
     if a.max_mm is None:
         return f"recorded: {where} (not compared with record {a.previous_id})"
     ranges = ", ".join(f"{r['max_mm']:.2f} mm at {r['range_m']:g} m" for r in a.ranges)
+    lost = sum(int(r["n_lost"]) for r in a.ranges)
+    if a.fired and lost:
+        return (f"RE-CALIBRATION ALERT: {lost} points that the previous calibration of {rec.serial_number} (record "
+                f"{a.previous_id}) triangulates cannot be triangulated with this one ({ranges} for the rest): "
+                f"check the scanner and this calibration before it is used; {where}")
     if a.fired:
         return (f"RE-CALIBRATION ALERT: the points move by up to {a.max_mm:.2f} mm against the previous calibration "
                 f"of {rec.serial_number} (record {a.previous_id}; {ranges}), more than --alert-mm {a.threshold_mm:g}: "
