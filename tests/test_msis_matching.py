@@ -232,6 +232,24 @@ def test_both_ways_fusion_is_the_information_weighted_mean_of_two_independent_es
     assert same.method == "acoustic_both_ways"
 
 
+def test_both_ways_with_a_direction_without_covariance_is_the_other_direction_not_a_crash():
+    """ICP that finds no overlap returns a zero covariance (no information): fusing it must not
+    raise (LinAlgError before); the direction with a covariance is the answer, and with neither
+    the match j onto i as it is."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-5, 5, (50, 2))
+    far_ij, far_ji = icp(a, a + 100.0, np.zeros(3)), icp(a + 100.0, a, np.zeros(3))
+    assert not np.any(far_ij.cov) and not np.any(far_ji.cov)
+    f = fuse_both_ways(far_ij, far_ji)
+    assert np.array_equal(f.x_ij, far_ij.x_ij) and not f.converged and f.method == "icp_line_both_ways"
+    x = np.array([0.3, -0.2, 0.1])
+    good = _match(ominus(x), np.diag([0.01, 0.01, 1e-4]), 1, 0)
+    only = fuse_both_ways(_match(x + 1.0, np.zeros((3, 3))), good)
+    assert np.allclose(only.x_ij, x, atol=1e-12) and np.all(np.linalg.eigvalsh(only.cov) > 0)
+    nan = fuse_both_ways(_match(x, np.diag([0.01, 0.01, 1e-4])), _match(ominus(x), np.full((3, 3), np.nan), 1, 0))
+    assert np.allclose(nan.x_ij, x) and np.all(np.isfinite(nan.cov))
+
+
 def _inverse_cov(x, C):
     """Covariance of ⊖x by finite differences (not the library's Jacobian)."""
     J = np.zeros((3, 3))

@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -535,6 +535,14 @@ def _range_pyramid(kind: str, scan: RangeScan, levels_m: Sequence[float], resolu
 BOTH_WAYS_COVARIANCE_SCALE = 1.3
 
 
+def _positive_definite(C: np.ndarray) -> bool:
+    """A finite, symmetric-positive-definite covariance (one that has an information matrix)."""
+    C = np.asarray(C, dtype=np.float64)
+    if not np.all(np.isfinite(C)):
+        return False
+    return bool(np.linalg.eigvalsh(0.5 * (C + C.T)).min() > 0.0)
+
+
 def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_WAYS_COVARIANCE_SCALE) -> Match:
     """One displacement ``x_ij`` from the match of j onto i and that of i onto j.
 
@@ -551,6 +559,10 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
     covariance_scale : float
         Multiplies the fused covariance.
 
+    A direction whose covariance is not finite and positive definite (ICP that found no
+    overlap) carries no weight: the other direction is returned alone, or ``m_ij`` when neither
+    has one.
+
     Returns
     -------
     Match
@@ -561,6 +573,15 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
     x_b = ominus(m_ji.x_ij)
     J = ominus_jacobian(m_ji.x_ij)
     C_b = J @ m_ji.cov @ J.T
+    ok_a, ok_b = _positive_definite(m_ij.cov), _positive_definite(C_b)
+    if not (ok_a and ok_b):
+        # a direction without a usable covariance (ICP that found no overlap, residual-free data)
+        # carries no weight: the other direction is the answer; with neither, j onto i as it is
+        t = m_ij.run_time_s + m_ji.run_time_s
+        if ok_b:
+            return replace(m_ij, method=m_ij.method + "_both_ways", x_ij=x_b, cov=C_b, degenerate=m_ji.degenerate,
+                           converged=m_ji.converged, run_time_s=t)
+        return replace(m_ij, method=m_ij.method + "_both_ways", run_time_s=t)
     d = x_b - m_ij.x_ij
     d[2] = wrap_angle(d[2])
     I_a, I_b = np.linalg.inv(m_ij.cov), np.linalg.inv(C_b)
