@@ -112,3 +112,10 @@ def test_a_boss_face_with_an_undetermined_edge_reads_not_measured():
     assert "-x\u00a0not\u00a0determined" in str(r1[4])
     assert r2[-1] == "not measured — face plane: too few points"
     assert not any(NOT_A_NUMBER.search(str(c)) for c in r1 + r2)
+
+
+def test_a_number_that_rounds_up_to_ten_thousand_keeps_its_digits():
+    from ulscal.io.report_html import num
+
+    assert num(9999.7) == "1.000e+04" and num(9999.7, unit="px") == "1.000e+04\u00a0px"
+    assert num(9999.4) == "9999" and num(12345.0) == "1.234e+04" and num(0.5) == "0.5"

@@ -71,9 +71,10 @@ def _number(x: Any, digits: int, decimals: int | None) -> str:
         return text[1:] if text.startswith("-") and float(text) == 0.0 else text       # no "-0.000"
     if x == 0.0:
         return "0"
-    if abs(x) >= 1e4 or abs(x) < 1e-3:
+    text = f"{x:.{digits}g}"
+    if abs(x) >= 1e4 or abs(x) < 1e-3 or "e" in text:   # "e": rounded up to 1e4 (9999.7 at 4 digits)
         return f"{x:.{max(digits - 1, 0)}e}"
-    return f"{x:.{digits}g}"
+    return text
 
 
 _NO_SIGMA = object()
