@@ -113,7 +113,17 @@ def test_a_failed_run_removes_its_own_folder_never_a_neighbour(tmp_path):
     assert not (tmp_path / "fresh").exists()                    # its own empty parents go too
     existing = tmp_path / "existing"
     existing.mkdir()
+    (existing / "before.txt").write_text("mine")
+    (existing / "old").mkdir()
     with pytest.raises(RuntimeError):
         with removing_new_folder_on_failure(existing):
+            (existing / "half.png").write_text("x")                # what the failed run added
+            (existing / "old" / "new.png").write_text("x")
+            (existing / "rig").mkdir()
+            (existing / "rig" / "laser_off.png").write_text("x")
             raise RuntimeError
-    assert existing.is_dir()
+    assert existing.is_dir() and sorted(p.relative_to(existing).as_posix() for p in existing.rglob("*")) == \
+        ["before.txt", "old"] and (existing / "before.txt").read_text() == "mine"
+    with removing_new_folder_on_failure(existing):               # a run that succeeds keeps what it wrote
+        (existing / "done.txt").write_text("ok")
+    assert (existing / "done.txt").is_file()

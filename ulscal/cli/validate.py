@@ -394,13 +394,16 @@ class removing_new_folder_on_failure:
     """Context manager: if ``folder`` does not exist on entry and the block fails (an exception,
     KeyboardInterrupt/SIGTERM included), ``folder`` is removed with what was written into it,
     and so are the missing parent folders this run made for it (on entry, one by one) — each only
-    if empty, so that a concurrent run's output beside it is never touched. A refused or
-    interrupted command leaves nothing behind; a folder that existed is left alone."""
+    if empty, so that a concurrent run's output beside it is never touched. A folder that existed
+    is kept with what it held on entry; the files and folders the block added to it are removed.
+    A refused or interrupted command leaves nothing behind."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
         self.leaf_is_new = not os.path.lexists(self.folder)
         self.made: list = []                    # parents this run created, outermost first
+        # what an existing folder held on entry (everything else in it on failure is this run's)
+        self.held: set[Path] = set() if self.leaf_is_new or not self.folder.is_dir() else set(self.folder.rglob("*"))
 
     def __enter__(self):
         if self.leaf_is_new:
@@ -426,6 +429,13 @@ class removing_new_folder_on_failure:
 
         if self.leaf_is_new and self.folder.is_dir():
             shutil.rmtree(self.folder, ignore_errors=True)
+        elif not self.leaf_is_new and self.folder.is_dir():
+            added = [p for p in self.folder.rglob("*") if p not in self.held]
+            for p in sorted(added, key=lambda q: len(q.parts), reverse=True):     # files before their folders
+                try:
+                    shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                except OSError:
+                    pass
         for p in reversed(self.made):
             try:
                 os.rmdir(p)                     # only if empty
