@@ -573,15 +573,15 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
     x_b = ominus(m_ji.x_ij)
     J = ominus_jacobian(m_ji.x_ij)
     C_b = J @ m_ji.cov @ J.T
+    name, t = m_ij.method + "_both_ways", m_ij.run_time_s + m_ji.run_time_s
     ok_a, ok_b = _positive_definite(m_ij.cov), _positive_definite(C_b)
     if not (ok_a and ok_b):
         # a direction without a usable covariance (ICP that found no overlap, residual-free data)
         # carries no weight: the other direction is the answer; with neither, j onto i as it is
-        t = m_ij.run_time_s + m_ji.run_time_s
         if ok_b:
-            return replace(m_ij, method=m_ij.method + "_both_ways", x_ij=x_b, cov=C_b, degenerate=m_ji.degenerate,
+            return replace(m_ij, method=name, x_ij=x_b, cov=C_b, degenerate=m_ji.degenerate,
                            converged=m_ji.converged, run_time_s=t)
-        return replace(m_ij, method=m_ij.method + "_both_ways", run_time_s=t)
+        return replace(m_ij, method=name, run_time_s=t)
     d = x_b - m_ij.x_ij
     d[2] = wrap_angle(d[2])
     I_a, I_b = np.linalg.inv(m_ij.cov), np.linalg.inv(C_b)
@@ -589,10 +589,8 @@ def fuse_both_ways(m_ij: Match, m_ji: Match, *, covariance_scale: float = BOTH_W
     x = m_ij.x_ij + C @ I_b @ d
     x[2] = float(wrap_angle(x[2]))
     C = covariance_scale * 0.5 * (C + C.T)
-    return Match(i=m_ij.i, j=m_ij.j, method=m_ij.method + "_both_ways", x_ij=x, cov=C, x_prior=m_ij.x_prior,
-                 score=m_ij.score, score_per_point=m_ij.score_per_point, n_points=m_ij.n_points,
-                 fraction_on_field=m_ij.fraction_on_field, degenerate=m_ij.degenerate or m_ji.degenerate,
-                 converged=m_ij.converged and m_ji.converged, run_time_s=m_ij.run_time_s + m_ji.run_time_s)
+    return replace(m_ij, method=name, x_ij=x, cov=C, degenerate=m_ij.degenerate or m_ji.degenerate,
+                   converged=m_ij.converged and m_ji.converged, run_time_s=t)
 
 
 def match_pair(hist: Histories, i: int, j: int, *, method: str = "acoustic", params: MatchParams | None = None,
